@@ -1,0 +1,1 @@
+"""Bundled family adapters and reference architectures (DP-T, MDT-V, MoDE)."""

@@ -1,0 +1,70 @@
+"""policyprune: make transformer diffusion policies small and fast (LightDP, ICCV 2025).
+
+The public API is about ten names; heavy optional dependencies (onnx, onnxruntime, coremltools,
+gym) are imported only by the functions that need them, so ``import policyprune`` stays light.
+
+Example:
+    >>> import policyprune as pp
+    >>> pp.PruneConfig(scheme="2:8").scheme
+    '2:8'
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+from .adapter import (
+    Adapter,
+    Block,
+    BlockGroup,
+    DenoiserInputs,
+    available_adapters,
+    get_adapter,
+    register_adapter,
+)
+from .gates import GateSet, PruneConfig, insert_gates, remove_gates
+from .prune import PruneResult, apply_prune, finalize, load_pruned, save_pruned, selection_result
+from .scheme import plan_scheme
+from .scoring import score_blocks
+
+__version__ = "0.1.0"
+
+# name -> module, imported on first use (they pull in onnx / onnxruntime / coremltools).
+_LAZY = {
+    "ConsistencyDistiller": "policyprune.distill",
+    "DistillConfig": "policyprune.distill",
+    "export": "policyprune.export",
+    "analyze": "policyprune.bench",
+    "prune_and_finetune": "policyprune.finetune",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'policyprune' has no attribute {name!r}")
+
+
+__all__ = [
+    "Adapter",
+    "Block",
+    "BlockGroup",
+    "DenoiserInputs",
+    "GateSet",
+    "PruneConfig",
+    "PruneResult",
+    "apply_prune",
+    "available_adapters",
+    "finalize",
+    "get_adapter",
+    "insert_gates",
+    "load_pruned",
+    "plan_scheme",
+    "register_adapter",
+    "remove_gates",
+    "save_pruned",
+    "score_blocks",
+    "selection_result",
+    *_LAZY,
+]

@@ -1,0 +1,1 @@
+"""Params, FLOPs and per-backend latency."""

@@ -1,0 +1,1 @@
+"""Whole-sampler export to ONNX Runtime and Core ML."""

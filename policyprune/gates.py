@@ -1,0 +1,337 @@
+"""Learnable N:M depth gates: Gumbel-softmax over each run's C(M, N) keep-masks.
+
+For every N:M run (see :mod:`policyprune.scheme`) the :class:`GateSet` holds one logit per
+keep-mask. A block's output becomes ``x + m * (block(x) - x)``: with ``m = 0`` the block is the
+identity. Gates are applied with forward hooks on the blocks the adapter names, so the user's
+model is not forked, its ``state_dict`` keys are unchanged, and :func:`remove_gates` restores it.
+
+* training: ``F.gumbel_softmax(logits * scaling, tau, hard=True)``, one draw per sample of the
+  batch and per denoiser call; straight-through, so the logits get gradients;
+* eval: the argmax mask, deterministically, so evaluating the gated model in eval mode is
+  evaluating the model :func:`policyprune.finalize` will keep.
+
+Initialisation (the sign convention): with p_i the normalised importance of block i inside its
+run, the logit of mask c is ``sum_{i kept by c} p_i``. A more important block therefore raises the
+logit of every mask that keeps it.
+
+Example:
+    >>> import torch
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> m = TransformerForDiffusion(input_dim=2, output_dim=2, horizon=8, n_obs_steps=2,
+    ...     cond_dim=10, n_layer=4, n_head=2, n_emb=32, obs_as_cond=True, causal_attn=True)
+    >>> gates = insert_gates(m, PruneConfig(scheme="2:4"))
+    >>> [tuple(l.shape) for l in gates.logits]
+    [(6,)]
+    >>> opt = torch.optim.AdamW(gates.param_groups(lr=1e-4))
+    >>> remove_gates(m)
+"""
+
+from __future__ import annotations
+
+import math
+import weakref
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .adapter import Adapter, get_adapter, get_submodule
+from .scheme import NMGroup, SchemeLike, parse_runs, plan_scheme
+from .scoring import METHODS, normalize_scores, score_blocks
+
+GATES_ATTR = "prune_gates"
+
+
+@dataclass(frozen=True)
+class PruneConfig:
+    """How to prune: the N:M scheme and the gate schedule.
+
+    Args:
+        scheme: ``"2:8"``, ``"D4/2-4"``, ``[(1, 4), (1, 4)]`` or a dict per block group.
+        groups: block groups to prune (default: all, or the keys of a dict scheme).
+        score_method: importance used to initialise the gates (``svd`` by default).
+        tau: Gumbel-softmax temperature annealed from ``tau[0]`` to ``tau[1]``.
+        scaling: logit multiplier annealed from ``scaling[0]`` to ``scaling[1]`` (constant by
+            default: 100, sharpening the score-initialised prior).
+        gate_lr_mult: gate learning rate relative to the base rate.
+        anneal: ``"linear"`` or ``"cosine"`` interpolation of tau and scaling over progress.
+
+    >>> PruneConfig(scheme="5:4")
+    Traceback (most recent call last):
+    ...
+    ValueError: scheme '5:4': N must be <= M, got N=5, M=4
+    """
+
+    scheme: SchemeLike = "2:4"
+    groups: Sequence[str] | None = None
+    score_method: str = "svd"
+    tau: tuple[float, float] = (4.0, 0.1)
+    scaling: tuple[float, float] = (100.0, 100.0)
+    gate_lr_mult: float = 10.0
+    anneal: str = "linear"
+    score_kwargs: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        specs = self.scheme.values() if isinstance(self.scheme, Mapping) else [self.scheme]
+        for spec in specs:
+            parse_runs(spec)
+        if self.score_method not in METHODS:
+            raise ValueError(
+                f"score_method: expected one of {list(METHODS)}, got {self.score_method!r}"
+            )
+        for name in ("tau", "scaling"):
+            pair = getattr(self, name)
+            if len(pair) != 2 or not all(isinstance(v, (int, float)) and v > 0 for v in pair):
+                raise ValueError(f"{name}: expected (start, end) with both > 0, got {pair!r}")
+        if self.gate_lr_mult <= 0:
+            raise ValueError(f"gate_lr_mult: expected > 0, got {self.gate_lr_mult}")
+        if self.anneal not in ("linear", "cosine"):
+            raise ValueError(f"anneal: expected 'linear' or 'cosine', got {self.anneal!r}")
+
+
+def _interp(start: float, end: float, progress: float, kind: str) -> float:
+    w = progress if kind == "linear" else 0.5 * (1.0 - math.cos(math.pi * progress))
+    return start + (end - start) * w
+
+
+class GateSet(nn.Module):
+    """The learnable gates of one policy; attached to it as the submodule ``prune_gates``."""
+
+    def __init__(
+        self,
+        runs: Sequence[NMGroup],
+        block_paths: Mapping[tuple[str, int], str],
+        init_logits: Sequence[Tensor],
+        config: PruneConfig,
+        adapter_name: str,
+        scores: Mapping[str, float],
+    ) -> None:
+        super().__init__()
+        self.runs = list(runs)
+        self.block_paths = dict(block_paths)
+        self.config = config
+        self.adapter_name = adapter_name
+        self.scores = dict(scores)
+        self.logits = nn.ParameterList([nn.Parameter(l.clone().float()) for l in init_logits])
+        for i, run in enumerate(self.runs):
+            self.register_buffer(f"masks_{i}", run.masks(), persistent=False)  # (C, M)
+        # Progress is state: a resumed run continues the anneal where it stopped.
+        self.register_buffer("progress", torch.zeros(()))
+        self._override: list[Tensor] | None = None
+        self._current: list[Tensor] | None = None  # masks of the denoiser call in flight
+        self._handles: list[Any] = []
+        self._policy_ref: weakref.ReferenceType[nn.Module] | None = None
+
+    # ---- schedule -------------------------------------------------------------------------
+    @property
+    def tau(self) -> float:
+        """Current Gumbel-softmax temperature."""
+        return _interp(*self.config.tau, float(self.progress), self.config.anneal)
+
+    @property
+    def scaling(self) -> float:
+        """Current logit multiplier."""
+        return _interp(*self.config.scaling, float(self.progress), self.config.anneal)
+
+    def step(self, progress: float) -> None:
+        """Set training progress in [0, 1]; tau and scaling follow it."""
+        if not 0.0 <= progress <= 1.0:
+            raise ValueError(f"progress: expected a value in [0, 1], got {progress}")
+        self.progress.fill_(progress)
+
+    def mask_table(self, i: int) -> Tensor:
+        """The (C, M) keep-mask table of run ``i``."""
+        return getattr(self, f"masks_{i}")
+
+    # ---- masks ----------------------------------------------------------------------------
+    def best_choice(self) -> list[int]:
+        """Index of the highest-logit mask of each run."""
+        return [int(l.detach().argmax()) for l in self.logits]
+
+    def best_masks(self) -> list[Tensor]:
+        """The argmax keep-mask (M,) of each run."""
+        return [self.mask_table(i)[c] for i, c in enumerate(self.best_choice())]
+
+    def probabilities(self) -> list[Tensor]:
+        """Softmax over masks of ``logits * scaling / tau`` at the current progress."""
+        return [
+            torch.softmax(l.detach() * self.scaling / self.tau, dim=0) for l in self.logits
+        ]
+
+    def sample_masks(self, batch: int) -> list[Tensor]:
+        """Per-sample block masks (B, M) of every run for one denoiser call."""
+        if self._override is not None:
+            return [m.expand(batch, -1) for m in self._override]
+        out = []
+        for i, logit in enumerate(self.logits):
+            table = self.mask_table(i).to(logit.dtype)  # (C, M)
+            if self.training:
+                scaled = (logit * self.scaling).expand(batch, -1)  # (B, C)
+                onehot = F.gumbel_softmax(scaled, tau=self.tau, hard=True)  # (B, C)
+            else:
+                onehot = F.one_hot(logit.detach().argmax(), table.shape[0]).to(table.dtype)
+                onehot = onehot.expand(batch, -1)  # (B, C)
+            out.append(onehot @ table)  # (B, M), straight-through gradient to the logits
+        return out
+
+    @contextmanager
+    def forced(self, masks: str | Sequence[Tensor | Sequence[float]]) -> Iterator[None]:
+        """Force masks: ``"all"`` keeps every block; or one (M,) 0/1 mask per run."""
+        if masks == "all":
+            forced = [torch.ones(run.m) for run in self.runs]
+        else:
+            if isinstance(masks, str) or len(masks) != len(self.runs):
+                raise ValueError(
+                    f"masks: expected 'all' or {len(self.runs)} masks (one per run), got {masks!r}"
+                )
+            forced = [torch.as_tensor(m, dtype=torch.float32) for m in masks]
+            for run, m in zip(self.runs, forced):
+                if m.shape != (run.m,):
+                    raise ValueError(f"mask for {run.key}: expected shape ({run.m},), got {tuple(m.shape)}")
+        previous, self._override = self._override, forced
+        try:
+            yield
+        finally:
+            self._override = previous
+
+    # ---- hooks ----------------------------------------------------------------------------
+    def _begin_call(self, *_: Any) -> None:
+        self._current = None
+
+    def _gate_hook(self, run_index: int, position: int, adapter: Adapter):
+        def hook(module: nn.Module, args: tuple, kwargs: dict, out: Any) -> Any:
+            x = adapter.block_identity(args, kwargs)
+            if self._current is None or self._current[0].shape[0] != x.shape[0]:
+                self._current = self.sample_masks(x.shape[0])
+            m = self._current[run_index][:, position].to(x.device)  # (B,)
+            if isinstance(out, tuple):
+                return (adapter.apply_block_mask(x, out[0], m), *out[1:])
+            return adapter.apply_block_mask(x, out, m)
+
+        return hook
+
+    def attach(self, policy: nn.Module, adapter: Adapter) -> None:
+        """Register the hooks on ``policy``'s blocks (called by :func:`insert_gates`)."""
+        self._policy_ref = weakref.ref(policy)
+        denoiser = adapter.denoiser_module(policy)
+        self._handles.append(denoiser.register_forward_pre_hook(self._begin_call))
+        for i, run in enumerate(self.runs):
+            for pos, idx in enumerate(run.indices):
+                block = get_submodule(policy, self.block_paths[(run.group, idx)])
+                self._handles.append(
+                    block.register_forward_hook(self._gate_hook(i, pos, adapter), with_kwargs=True)
+                )
+
+    def detach_hooks(self) -> None:
+        """Remove every hook this gate set registered."""
+        for h in self._handles:
+            h.remove()
+        self._handles.clear()
+        self._current = None
+
+    # ---- optimisation ---------------------------------------------------------------------
+    def param_groups(
+        self,
+        lr: float,
+        weight_decay: float = 0.0,
+        model_params: Sequence[nn.Parameter] | None = None,
+    ) -> list[dict[str, Any]]:
+        """Optimizer groups: the model's parameters, then the gates' (lr x ``gate_lr_mult``,
+        no weight decay). Build the optimizer from these *after* :func:`insert_gates`."""
+        gate_ids = {id(p) for p in self.parameters()}
+        if model_params is None:
+            policy = self._policy_ref() if self._policy_ref is not None else None
+            model_params = [] if policy is None else list(policy.parameters())
+        rest = [p for p in model_params if id(p) not in gate_ids and p.requires_grad]
+        groups: list[dict[str, Any]] = []
+        if rest:
+            groups.append({"params": rest, "lr": lr, "weight_decay": weight_decay})
+        groups.append(
+            {
+                "params": list(self.parameters()),
+                "lr": lr * self.config.gate_lr_mult,
+                "weight_decay": 0.0,
+                "name": "prune_gates",
+            }
+        )
+        return groups
+
+
+def init_logits(runs: Sequence[NMGroup], paths: Mapping[tuple[str, int], str],
+                scores: Mapping[str, float]) -> list[Tensor]:
+    """Logit of each mask = sum of the normalised scores of the blocks it keeps (per run)."""
+    logits = []
+    for run in runs:
+        run_paths = [paths[(run.group, i)] for i in run.indices]
+        p = torch.tensor(normalize_scores(scores, run_paths), dtype=torch.float64)  # (M,)
+        logits.append((run.masks().double() @ p).float())  # (C,)
+    return logits
+
+
+def insert_gates(
+    policy: nn.Module,
+    config: PruneConfig,
+    adapter: Adapter | str | None = None,
+    scores: Mapping[str, float] | None = None,
+) -> GateSet:
+    """Attach a :class:`GateSet` to ``policy`` (as ``policy.prune_gates``) and return it.
+
+    Scores default to ``score_blocks(policy, adapter, config.score_method)``; unknown block
+    paths in a given ``scores`` are an error.
+    """
+    if not isinstance(config, PruneConfig):
+        raise TypeError(f"config: expected a PruneConfig, got {type(config).__name__}")
+    if isinstance(getattr(policy, GATES_ATTR, None), GateSet):
+        raise ValueError(
+            f"{type(policy).__name__} already has gates (policy.{GATES_ATTR}); call "
+            "remove_gates(policy) or finalize(policy) first"
+        )
+    adapter = adapter if isinstance(adapter, Adapter) else get_adapter(adapter or policy)
+    groups = adapter.block_groups(policy)
+    runs = plan_scheme(config.scheme, groups, config.groups)
+    paths = {(g.name, b.index): b.path for g in groups for b in g.blocks}
+    if scores is None:
+        scores = score_blocks(
+            policy,
+            adapter,
+            config.score_method,
+            groups=sorted({r.group for r in runs}),
+            **dict(config.score_kwargs),
+        )
+    else:
+        unknown = sorted(set(scores) - set(paths.values()))
+        if unknown:
+            raise ValueError(
+                f"scores: unknown block paths {unknown}; this model's blocks are "
+                f"{sorted(paths.values())}"
+            )
+    gates = GateSet(runs, paths, init_logits(runs, paths, scores), config, adapter.name, scores)
+    device = next(iter(policy.parameters()), torch.zeros(())).device
+    gates.to(device)
+    gates.train(policy.training)
+    policy.add_module(GATES_ATTR, gates)
+    gates.attach(policy, adapter)
+    return gates
+
+
+def get_gates(policy: nn.Module) -> GateSet:
+    """The policy's :class:`GateSet`, or a clear error when it has none."""
+    gates = getattr(policy, GATES_ATTR, None)
+    if not isinstance(gates, GateSet):
+        raise ValueError(
+            f"{type(policy).__name__} has no gates (expected policy.{GATES_ATTR}, a GateSet); "
+            "call insert_gates first (finalize also removes them, so it cannot run twice)"
+        )
+    return gates
+
+
+def remove_gates(policy: nn.Module) -> GateSet:
+    """Detach the hooks and the submodule: the policy is exactly the original module again."""
+    gates = get_gates(policy)
+    gates.detach_hooks()
+    delattr(policy, GATES_ATTR)
+    return gates

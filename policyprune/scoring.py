@@ -1,0 +1,227 @@
+"""Block importance scores: SVD residual (LightDP) and the baselines used in ablations.
+
+``svd``        I(block) = sum over the block's scored matrices W of ||W - U_k S_k V_k^T||_F, the
+               Frobenius residual of the rank-k truncated SVD. It equals sqrt(sum_{i>k} s_i^2), so
+               only singular values are needed. k is fixed (``rank=``) or the smallest k keeping
+               ``energy`` of sum s^2, capped by ``max_rank``.
+``bi``         block influence 1 - cos(input, output), averaged over calibration batches: a block
+               that barely changes its input is unimportant.
+``magnitude``  sum of ||W||_F over the scored matrices.
+``random``     seeded uniform scores.
+``first``      decreasing with depth, so every N:M run keeps its first N blocks: what the authors'
+               released export effectively did.
+
+Higher is always more important. Scores come back as plain data (block path -> float); nothing is
+written onto the model and every module's train/eval mode is restored.
+
+Example:
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> m = TransformerForDiffusion(input_dim=2, output_dim=2, horizon=8, n_obs_steps=2,
+    ...     cond_dim=10, n_layer=2, n_head=2, n_emb=32, obs_as_cond=True, causal_attn=True)
+    >>> sorted(score_blocks(m))
+    ['decoder.layers.0', 'decoder.layers.1']
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from contextlib import contextmanager
+from typing import Iterator, Literal
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .adapter import Adapter, Block, DenoiserInputs, get_adapter, get_submodule
+
+ScoreMethod = Literal["svd", "bi", "magnitude", "random", "first"]
+METHODS: tuple[str, ...] = ("svd", "bi", "magnitude", "random", "first")
+
+
+def svd_rank(s: Tensor, rank: int | None, energy: float, max_rank: int | None) -> int:
+    """The truncation rank k for singular values ``s`` (descending).
+
+    >>> svd_rank(torch.tensor([3.0, 1.0, 0.0]), None, 0.9, None)
+    1
+    """
+    if rank is not None:
+        return min(rank, s.numel())
+    e = (s.double() ** 2).cumsum(0)
+    total = e[-1]
+    if total == 0:
+        return 0
+    k = int(torch.searchsorted(e / total, torch.tensor(energy, dtype=e.dtype)).item()) + 1
+    k = min(k, s.numel())
+    return k if max_rank is None else min(k, max_rank)
+
+
+def svd_residual(
+    w: Tensor, rank: int | None = None, energy: float = 0.9, max_rank: int | None = None
+) -> float:
+    """||W - U_k S_k V_k^T||_F, computed in float64 from the singular values.
+
+    >>> round(svd_residual(torch.diag(torch.tensor([3.0, 2.0, 1.0])), rank=1), 6)
+    2.236068
+    """
+    s = torch.linalg.svdvals(w.detach().to("cpu", torch.float64))  # (min(m, n),)
+    k = svd_rank(s, rank, energy, max_rank)
+    return float(torch.sqrt((s[k:] ** 2).sum()))
+
+
+def _check_finite(name: str, w: Tensor) -> None:
+    if w.ndim != 2:
+        raise ValueError(f"scored matrix {name!r}: expected a 2-D weight, got shape {tuple(w.shape)}")
+    if not torch.isfinite(w).all():
+        bad = int((~torch.isfinite(w)).sum())
+        raise ValueError(
+            f"scored matrix {name!r}: expected finite weights, got {bad} NaN/inf entries"
+        )
+
+
+@contextmanager
+def preserved_modes(module: nn.Module) -> Iterator[None]:
+    """Restore every submodule's ``training`` flag on exit."""
+    modes = [(m, m.training) for m in module.modules()]
+    try:
+        yield
+    finally:
+        for m, training in modes:
+            m.training = training
+
+
+def _blocks(policy: nn.Module, adapter: Adapter, groups: Sequence[str] | None) -> list[Block]:
+    all_groups = adapter.block_groups(policy)
+    names = [g.name for g in all_groups]
+    if groups is not None:
+        unknown = sorted(set(groups) - set(names))
+        if unknown:
+            raise ValueError(f"groups: {unknown} are not block groups; the model has {names}")
+    return [b for g in all_groups if groups is None or g.name in groups for b in g.blocks]
+
+
+def _matrix_score(
+    policy: nn.Module, adapter: Adapter, block: Block, fn, **kw
+) -> float:
+    mats = adapter.score_matrices(policy, block)
+    if not mats:
+        raise ValueError(f"block {block.path!r}: the adapter lists no matrices to score")
+    weights = adapter.matrix_weights(policy, block, list(mats)) or {}
+    total = 0.0
+    for name, w in mats.items():
+        _check_finite(f"{block.path}.{name}", w)
+        total += weights.get(name, 1.0) * fn(w, **kw)
+    return total
+
+
+def _block_influence(
+    policy: nn.Module,
+    adapter: Adapter,
+    blocks: list[Block],
+    calibration: Iterable[DenoiserInputs] | None,
+) -> dict[str, float]:
+    if calibration is None:
+        raise ValueError("method='bi': pass calibration batches (an iterable of DenoiserInputs)")
+    sums = {b.path: 0.0 for b in blocks}
+    count = 0
+    handles = []
+
+    def hook_for(path: str):
+        def hook(module, args, kwargs, out):
+            x = adapter.block_identity(args, kwargs)
+            y = out[0] if isinstance(out, tuple) else out
+            cos = F.cosine_similarity(x.flatten(1).double(), y.flatten(1).double(), dim=-1)
+            sums[path] += float((1.0 - cos).mean())
+
+        return hook
+
+    for b in blocks:
+        handles.append(
+            get_submodule(policy, b.path).register_forward_hook(hook_for(b.path), with_kwargs=True)
+        )
+    try:
+        with preserved_modes(policy), torch.no_grad():
+            policy.eval()
+            for batch in calibration:
+                if not isinstance(batch, DenoiserInputs):
+                    raise TypeError(
+                        f"calibration: expected DenoiserInputs items, got {type(batch).__name__}"
+                    )
+                adapter.denoise(policy, batch.sample, batch.t, batch.cond)
+                count += 1
+    finally:
+        for h in handles:
+            h.remove()
+    if count == 0:
+        raise ValueError("calibration: expected at least one batch, got none")
+    return {p: s / count for p, s in sums.items()}
+
+
+def score_blocks(
+    policy: nn.Module,
+    adapter: Adapter | str | None = None,
+    method: ScoreMethod = "svd",
+    *,
+    rank: int | None = None,
+    energy: float = 0.9,
+    max_rank: int | None = None,
+    calibration: Iterable[DenoiserInputs] | None = None,
+    seed: int = 0,
+    groups: Sequence[str] | None = None,
+) -> dict[str, float]:
+    """Importance of every block (block path -> score, higher = more important).
+
+    Args:
+        policy: the model (not modified).
+        adapter: an adapter, its name, or None to look it up.
+        method: one of ``svd`` (default), ``bi``, ``magnitude``, ``random``, ``first``.
+        rank / energy / max_rank: the SVD truncation rule (fixed k, or energy fraction + cap).
+        calibration: DenoiserInputs batches, for ``bi``.
+        seed: for ``random``.
+        groups: restrict to these block groups.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {list(METHODS)}, got {method!r}")
+    if not 0.0 < energy <= 1.0:
+        raise ValueError(f"energy: expected a fraction in (0, 1], got {energy}")
+    if rank is not None and rank < 0:
+        raise ValueError(f"rank: expected an integer >= 0, got {rank}")
+    adapter = adapter if isinstance(adapter, Adapter) else get_adapter(adapter or policy)
+    blocks = _blocks(policy, adapter, groups)
+    if method == "svd":
+        return {
+            b.path: _matrix_score(
+                policy, adapter, b, svd_residual, rank=rank, energy=energy, max_rank=max_rank
+            )
+            for b in blocks
+        }
+    if method == "magnitude":
+        return {
+            b.path: _matrix_score(policy, adapter, b, lambda w: float(w.detach().double().norm()))
+            for b in blocks
+        }
+    if method == "bi":
+        return _block_influence(policy, adapter, blocks, calibration)
+    if method == "random":
+        g = torch.Generator().manual_seed(seed)
+        values = torch.rand(len(blocks), generator=g, dtype=torch.float64)
+        return {b.path: float(v) for b, v in zip(blocks, values)}
+    # "first": strictly decreasing with depth inside each group.
+    return {b.path: float(1.0 / (1 + b.index)) for b in blocks}
+
+
+def normalize_scores(scores: Mapping[str, float], paths: Sequence[str]) -> list[float]:
+    """p_i = I_i / sum_j I_j over ``paths`` (the blocks pruned together); errors on unknown paths.
+
+    >>> normalize_scores({"a": 1.0, "b": 3.0}, ["a", "b"])
+    [0.25, 0.75]
+    """
+    missing = [p for p in paths if p not in scores]
+    if missing:
+        raise ValueError(f"scores: no score for blocks {missing}; scored blocks: {sorted(scores)}")
+    values = [float(scores[p]) for p in paths]
+    if any(not torch.isfinite(torch.tensor(v)) or v < 0 for v in values):
+        raise ValueError(f"scores for {list(paths)}: expected finite values >= 0, got {values}")
+    total = sum(values)
+    if total == 0:
+        return [1.0 / len(values)] * len(values)
+    return [v / total for v in values]
