@@ -170,6 +170,10 @@ class Adapter:
         """Optional per-matrix weights of the score sum (MoE: expert selection frequency)."""
         return None
 
+    def mlp_pairs(self, policy: nn.Module, block: Block) -> list[tuple[nn.Linear, nn.Linear]]:
+        """(up, down) linear pairs whose hidden width the optional width stage may shrink."""
+        return []
+
     # ---- (c) one denoiser call -----------------------------------------------------------
     def denoise(self, policy: nn.Module, sample: Tensor, t: Tensor, cond: Conditioning) -> Tensor:
         """One denoiser call; returns the raw network output, shaped like ``sample``."""
@@ -232,6 +236,7 @@ class Adapter:
 # ---- registry -------------------------------------------------------------------------------
 _REGISTRY: dict[str, Adapter] = {}
 _ENTRY_POINTS_LOADED = False
+_LOAD_FAILURES: dict[str, str] = {}
 ENTRY_POINT_GROUP = "policyprune.adapters"
 
 
@@ -270,7 +275,10 @@ def _load_entry_points() -> None:
     for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
         if ep.name in _REGISTRY:
             continue
-        register_adapter(ep.load())
+        try:
+            register_adapter(ep.load())
+        except Exception as err:  # a broken plug-in must not take the others down
+            _LOAD_FAILURES[ep.name] = f"{ep.value}: {type(err).__name__}: {err}"
 
 
 def available_adapters() -> list[str]:
@@ -303,6 +311,7 @@ def get_adapter(policy_or_name: nn.Module | str, *, fallback: bool = True) -> Ad
         if why is None:
             return adapter
         reasons.append(f"  - {name}: {why}")
+    reasons += [f"  - {name}: failed to load ({why})" for name, why in _LOAD_FAILURES.items()]
     if fallback:
         from .generic import GenericAdapter
 

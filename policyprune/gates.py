@@ -23,7 +23,7 @@ Example:
     >>> [tuple(l.shape) for l in gates.logits]
     [(6,)]
     >>> opt = torch.optim.AdamW(gates.param_groups(lr=1e-4))
-    >>> remove_gates(m)
+    >>> _ = remove_gates(m)
 """
 
 from __future__ import annotations

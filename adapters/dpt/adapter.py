@@ -94,6 +94,10 @@ class DPTAdapter(Adapter):
         out["linear2"] = layer.linear2.weight  # (D, F)
         return out
 
+    def mlp_pairs(self, policy: nn.Module, block: Block) -> list[tuple[nn.Linear, nn.Linear]]:
+        layer = get_submodule(policy, block.path)
+        return [(layer.linear1, layer.linear2)]
+
     # ---- shapes read off the module, so upstream instances work too ---------------------------
     @staticmethod
     def horizon(policy: nn.Module) -> int:

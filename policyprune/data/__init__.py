@@ -1,0 +1,1 @@
+"""Demonstration data: replay-buffer loading, sequence sampling, normalisation."""
