@@ -1,0 +1,52 @@
+"""Documentation that runs: every ```python runnable block in docs/ and README.md is executed.
+
+Blocks of one file share a namespace and run in order, like a notebook, in a temporary working
+directory. Relative links inside docs/ must point at files that exist.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCS = sorted((ROOT / "docs").glob("*.md")) + [ROOT / "README.md"]
+BLOCK = re.compile(r"^```python runnable[^\n]*\n(.*?)^```", re.S | re.M)
+LINK = re.compile(r"\[[^\]]*\]\(([^)\s]+)\)")
+
+
+def runnable_blocks(path: Path) -> list[str]:
+    return BLOCK.findall(path.read_text())
+
+
+@pytest.mark.parametrize("path", [p for p in DOCS if runnable_blocks(p)], ids=lambda p: p.name)
+def test_runnable_blocks_execute(path, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {"__name__": f"docs_{path.stem}"}
+    for i, code in enumerate(runnable_blocks(path)):
+        try:
+            exec(compile(code, f"{path.name}[block {i}]", "exec"), namespace)
+        except Exception as err:  # say which block failed
+            raise AssertionError(f"{path.name}, runnable block {i} failed: {err!r}") from err
+
+
+@pytest.mark.parametrize("path", DOCS, ids=lambda p: p.name)
+def test_relative_links_resolve(path):
+    broken = []
+    for target in LINK.findall(path.read_text()):
+        if re.match(r"^[a-z]+://|^mailto:|^#", target):
+            continue
+        file_part = target.split("#", 1)[0]
+        if file_part and not (path.parent / file_part).exists():
+            broken.append(target)
+    assert not broken, f"{path.name}: broken relative links {broken}"
+
+
+def test_docs_exist_and_have_runnable_examples():
+    names = {p.name for p in DOCS}
+    assert "README.md" in names
+    assert sum(len(runnable_blocks(p)) for p in DOCS) >= 1
+    assert os.path.isdir(ROOT / "docs")
