@@ -1,0 +1,7 @@
+"""MoDE: the MoDeDiT mixture-of-denoising-experts transformer in its EDM GCDenoiser
+(reference model + adapter)."""
+
+from .adapter import MoDEAdapter
+from .model import GCDenoiser, MoDeDiT
+
+__all__ = ["GCDenoiser", "MoDEAdapter", "MoDeDiT"]
