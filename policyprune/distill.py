@@ -1,0 +1,760 @@
+"""Consistency distillation of a (pruned) student from a diffusion teacher (LightDP Sec. 4.4).
+
+Per training example (the user keeps the loop: ``loss.backward(); opt.step();
+distiller.update_target()``):
+
+1. draw a solver-grid interval ``n -> n + k`` uniformly and noise the action to ``x_{n+k}``;
+2. ``x̂_n``: one deterministic teacher ODE step from ``n + k`` to ``n`` (DDIM for DDPM teachers,
+   Heun/Euler for EDM teachers; teacher in eval mode, no grad; optional classifier-free guidance);
+3. target ``f_target(x̂_n, n)`` with the EMA target network (eval mode, no grad); at ``n = 0``
+   (the clean action) the boundary makes it ``x̂_0`` itself;
+4. loss ``d(f_student(x_{n+k}, n + k), target)``, L2 or pseudo-Huber.
+
+The consistency function is ``f(x, n) = c_skip(n) x + c_out(n) F(x, t_model(n))`` with LCM's
+boundary scalings ``c_skip = sd^2 / (tau^2 + sd^2)``, ``c_out = tau / sqrt(tau^2 + sd^2)`` at the
+scaled time ``tau = time_scale * u(n)`` (``c_skip = 1``, ``c_out = 0`` exactly at ``n = 0``):
+
+* ``F`` is the student's raw output, read as an **x0 prediction** (the paper distils the x0
+  prediction). A DP-T student initialised from an epsilon teacher therefore relearns its output
+  head; in exchange no ``1 / sqrt(alpha_bar)`` amplification is applied at the noisiest
+  timestep (``alpha_bar ~ 2e-7`` for DP-T's cosine schedule). ``F`` gets the same time input as
+  the teacher (the DDPM timestep / the EDM sigma).
+* discrete schedules: ``u(n) = n``, the number of DDPM steps from clean data (timestep + 1), and
+  ``time_scale = 10`` as LCM; EDM: ``u(n) = sigma_n``, ``time_scale = 10`` too, so that ``c_out``
+  is ~1 above sigma ~0.3 and an x0-predicting EDM wrapper starts close to ``f``.
+
+EMA target: a deep copy of the (unwrapped) student made at construction, ``requires_grad=False``,
+eval mode. ``update_target()`` does ``target = mu * target + (1 - mu) * student`` with
+``mu = ema_start + (ema_end - ema_start) * p`` (``ema_schedule="linear"``, default) or
+``ema_end - (ema_end - ema_start) * (1 + cos(pi p)) / 2`` (``"cosine"``), where ``p`` is
+:attr:`ConsistencyDistiller.progress` (set it, or give ``total_steps`` to count it). Paper:
+0.95 -> 0.999.
+
+Randomness (grid indices and noise) comes from a generator re-seeded on every ``loss`` call from
+``(seed, rank, call count)``: resuming from :meth:`~ConsistencyDistiller.save` is bit-identical
+(student dropout uses the global RNG, as usual) and DDP ranks draw different noise.
+
+Example:
+    >>> import torch, copy
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> from policyprune.schedules import DiscreteSchedule
+    >>> teacher = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=2,
+    ...     n_head=2, n_emb=16, causal_attn=True)
+    >>> student = copy.deepcopy(teacher)
+    >>> d = ConsistencyDistiller(teacher, student, DiscreteSchedule.make(100))
+    >>> loss = d.loss({"action": torch.randn(4, 8, 2), "cond": {"cond": torch.randn(4, 2, 4)}})
+    >>> loss.backward(); d.update_target()
+    0.95
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import dataclasses
+import json
+import math
+import os
+import warnings
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from .adapter import Adapter, Conditioning, check_denoiser_output, get_adapter
+from .sampling import ConsistencySampler, check_kinds
+from .schedules import Schedule
+from .solvers import STOCHASTIC, default_skip, get_solver, guided
+
+LOSSES = ("l2", "huber")
+EMA_SCHEDULES = ("linear", "cosine")
+FORMAT = "policyprune.distill/1"
+
+
+def _bad(field: str, expected: str, value: Any) -> ValueError:
+    return ValueError(f"`{field}={value!r}`: expected {expected}, got {value!r}")
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_real(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+@dataclass(frozen=True)
+class DistillConfig:
+    """Hyper-parameters of consistency distillation (validated on construction).
+
+    Args:
+        skip: solver skip interval ``k`` in schedule positions; must divide the schedule's step
+            count. ``None``: ``num_steps // 10`` when 10 divides it (DP-T: 10), else 1 (EDM).
+        solver: ``"ddim"`` (discrete) or ``"euler"`` / ``"heun"`` (EDM); ``None``: ddim / heun.
+        loss: ``"l2"`` (mean squared error) or ``"huber"`` (pseudo-Huber per sample,
+            ``sqrt(|d|^2 + c^2) - c``).
+        huber_c: pseudo-Huber ``c``; ``None``: ``0.00054 * sqrt(numel per sample)`` (iCT).
+        sigma_data: boundary scalings' ``sigma_data``; ``None``: the schedule's (0.5).
+        time_scale: boundary scalings' time scale; ``None``: 10 (LCM).
+        ema_start, ema_end: EMA decay at progress 0 and 1 (paper: 0.95 -> 0.999).
+        ema_schedule: ``"linear"`` or ``"cosine"`` ramp between them.
+        total_steps: optimizer steps of the run; progress = steps / total_steps when set.
+        guidance_scale: classifier-free guidance weight ``w`` of the teacher, or ``None``.
+        seed: seed of the grid-index / noise draws.
+
+    >>> round(DistillConfig(skip=10).ema_decay(0.5), 6)
+    0.9745
+    >>> DistillConfig(loss="l1")
+    Traceback (most recent call last):
+    ...
+    ValueError: `loss='l1'`: expected one of ['l2', 'huber'], got 'l1'
+    """
+
+    skip: int | None = None
+    solver: str | None = None
+    loss: str = "l2"
+    huber_c: float | None = None
+    sigma_data: float | None = None
+    time_scale: float | None = None
+    ema_start: float = 0.95
+    ema_end: float = 0.999
+    ema_schedule: str = "linear"
+    total_steps: int | None = None
+    guidance_scale: float | None = None
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.skip is not None and not (_is_int(self.skip) and self.skip >= 1):
+            raise _bad("skip", "None or an int >= 1", self.skip)
+        if self.solver is not None:
+            if not isinstance(self.solver, str):
+                raise _bad("solver", "None or a solver name", self.solver)
+            if self.solver.lower() in STOCHASTIC:
+                raise ValueError(
+                    f"`solver={self.solver!r}`: a stochastic sampler, not an ODE solver; "
+                    "expected one of ['ddim', 'euler', 'heun'], got " + repr(self.solver)
+                )
+            if self.solver not in ("ddim", "euler", "heun"):
+                raise _bad("solver", "one of ['ddim', 'euler', 'heun']", self.solver)
+        if self.loss not in LOSSES:
+            raise _bad("loss", f"one of {list(LOSSES)}", self.loss)
+        for name in ("huber_c", "sigma_data", "time_scale"):
+            v = getattr(self, name)
+            if v is not None and not (_is_real(v) and v > 0):
+                raise _bad(name, "None or a float > 0", v)
+        for name in ("ema_start", "ema_end"):
+            v = getattr(self, name)
+            if not (_is_real(v) and 0 <= v < 1):
+                raise _bad(name, "a float in [0, 1)", v)
+        if self.ema_start > self.ema_end:
+            raise ValueError(
+                f"`ema_start={self.ema_start}`: expected <= ema_end={self.ema_end}, "
+                f"got {self.ema_start}"
+            )
+        if self.ema_schedule not in EMA_SCHEDULES:
+            raise _bad("ema_schedule", f"one of {list(EMA_SCHEDULES)}", self.ema_schedule)
+        if self.total_steps is not None and not (
+            _is_int(self.total_steps) and self.total_steps >= 1
+        ):
+            raise _bad("total_steps", "None or an int >= 1", self.total_steps)
+        if self.guidance_scale is not None and not _is_real(self.guidance_scale):
+            raise _bad("guidance_scale", "None or a finite float", self.guidance_scale)
+        if not (_is_int(self.seed) and self.seed >= 0):
+            raise _bad("seed", "an int >= 0", self.seed)
+
+    def ema_decay(self, progress: float) -> float:
+        """EMA decay ``mu`` at training progress ``p`` in [0, 1] (clipped).
+
+        >>> c = DistillConfig()
+        >>> c.ema_decay(0.0), c.ema_decay(1.0)
+        (0.95, 0.999)
+        """
+        p = min(max(float(progress), 0.0), 1.0)
+        lo, hi = self.ema_start, self.ema_end
+        if self.ema_schedule == "linear":
+            return lo + (hi - lo) * p
+        return hi - (hi - lo) * (1.0 + math.cos(math.pi * p)) / 2.0
+
+    def resolve(self, schedule: Schedule) -> DistillConfig:
+        """A copy with every ``None`` default filled in for ``schedule``; checks ``skip``.
+
+        >>> from policyprune.schedules import DiscreteSchedule
+        >>> DistillConfig(skip=7).resolve(DiscreteSchedule.make(100))
+        Traceback (most recent call last):
+        ...
+        ValueError: `skip=7`: must divide num_train_timesteps=100, got 7
+        """
+        skip = default_skip(schedule) if self.skip is None else self.skip
+        schedule.check_skip(skip)
+        solver = get_solver(self.solver, schedule).name
+        return dataclasses.replace(
+            self,
+            skip=skip,
+            solver=solver,
+            sigma_data=schedule.default_sigma_data if self.sigma_data is None else self.sigma_data,
+            time_scale=schedule.default_time_scale if self.time_scale is None else self.time_scale,
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict.
+
+        >>> DistillConfig().to_dict()["loss"]
+        'l2'
+        """
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> DistillConfig:
+        """Inverse of :meth:`to_dict`; unknown keys are an error.
+
+        >>> DistillConfig.from_dict({"skip": 5}).skip
+        5
+        """
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"DistillConfig: unknown fields {unknown}; expected {sorted(names)}")
+        return cls(**data)
+
+
+def unwrap(module: nn.Module) -> nn.Module:
+    """The module inside a ``DistributedDataParallel`` / ``DataParallel`` wrapper (or itself).
+
+    >>> m = nn.Linear(1, 1)
+    >>> unwrap(m) is m
+    True
+    """
+    if isinstance(module, (nn.parallel.DistributedDataParallel, nn.DataParallel)):
+        return module.module
+    return module
+
+
+class _ForwardThrough:
+    """Looks like the wrapped module to an adapter, but calling it runs the wrapper.
+
+    Adapters read attributes of the policy (``policy.cond_obs_emb``) that a DDP wrapper hides;
+    the forward itself must go through the wrapper so DDP syncs gradients.
+    """
+
+    def __init__(self, wrapper: nn.Module) -> None:
+        self._wrapper = wrapper
+        self._module = unwrap(wrapper)
+        self.called = False
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._module, name)
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        self.called = True
+        return self._wrapper(*args, **kwargs)
+
+
+@contextlib.contextmanager
+def _eval_mode(module: nn.Module) -> Iterator[None]:
+    was = module.training
+    module.eval()
+    try:
+        yield
+    finally:
+        module.train(was)
+
+
+def _rank() -> int:
+    dist = torch.distributed
+    return dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
+
+
+def _mix_seed(seed: int, rank: int, count: int) -> int:
+    # Distinct streams per (seed, rank, call): resumable from the call count alone.
+    h = (seed * 0x9E3779B97F4A7C15 + rank * 0xBF58476D1CE4E5B9 + count * 0x94D049BB133111EB) % (
+        1 << 64
+    )
+    return h % (1 << 63)
+
+
+class ConsistencyDistiller:
+    """Consistency distillation of ``student`` from ``teacher`` (see the module docstring).
+
+    Args:
+        teacher: the frozen diffusion policy (put in eval mode during each teacher call).
+        student: the network to train (initialised from the teacher, possibly pruned), plain or
+            wrapped in ``DistributedDataParallel`` (its forward then runs through the wrapper;
+            the adapter must call ``policy(...)``, checked; DP-T's unused upstream
+            ``_dummy_variable`` needs ``find_unused_parameters=True``).
+        schedule: the teacher's :class:`~policyprune.schedules.Schedule`.
+        adapter: the family adapter; ``None``: looked up from the teacher.
+        config: :class:`DistillConfig`.
+        uncond: with ``guidance_scale``: ``uncond(cond) -> cond`` building the unconditional
+            conditioning of the teacher.
+
+    Batches are ``{"action": x0 (B, *action_shape), "cond": {...}}``. Build the distiller after
+    the student is on its device and pruned: the EMA target copies it here.
+
+    Example (the user's loop; see also :func:`distill`):
+        >>> # d = ConsistencyDistiller(teacher, student, DiscreteSchedule.make(100))
+        >>> # for batch in loader:
+        >>> #     opt.zero_grad(); d.loss(batch).backward(); opt.step(); d.update_target()
+        >>> # d.save("distill.safetensors", opt); actions = d.sampler(nfe=4).sample(cond)
+    """
+
+    def __init__(
+        self,
+        teacher: nn.Module,
+        student: nn.Module,
+        schedule: Schedule,
+        adapter: Adapter | None = None,
+        config: DistillConfig | None = None,
+        *,
+        uncond: Callable[[Conditioning], Conditioning] | None = None,
+    ) -> None:
+        config = DistillConfig() if config is None else config
+        if not isinstance(config, DistillConfig):
+            raise TypeError(f"config: expected a DistillConfig, got {type(config).__name__}")
+        if not isinstance(schedule, Schedule):
+            raise TypeError(f"schedule: expected a Schedule, got {type(schedule).__name__}")
+        if unwrap(student) is teacher:
+            raise ValueError(
+                "student: expected a separate copy of the teacher (copy.deepcopy(teacher)), "
+                "got the teacher itself"
+            )
+        self.adapter = get_adapter(teacher) if adapter is None else adapter
+        check_kinds(self.adapter, schedule)
+        if config.guidance_scale is not None and uncond is None:
+            raise ValueError(
+                f"uncond: expected a callable building the unconditional cond when "
+                f"guidance_scale={config.guidance_scale}, got None"
+            )
+        self.user_config = config
+        self.config = config.resolve(schedule)
+        self.teacher = teacher
+        self.student = student
+        self.schedule = schedule
+        self.uncond = uncond
+        self.solver = get_solver(self.config.solver, schedule)
+        self.grid = schedule.grid(self.config.skip)
+        self.target = copy.deepcopy(unwrap(student))
+        self.target.requires_grad_(False)
+        self.target.eval()
+        self.step = 0  # update_target() calls
+        self.draws = 0  # loss() calls
+        self._progress: float | None = None
+        self._generators: dict[torch.device, torch.Generator] = {}
+
+    # ---- properties --------------------------------------------------------------------------
+    @property
+    def skip(self) -> int:
+        """The resolved skip interval ``k``."""
+        return int(self.config.skip)  # type: ignore[arg-type]
+
+    @property
+    def student_module(self) -> nn.Module:
+        """The student without its DDP wrapper."""
+        return unwrap(self.student)
+
+    @property
+    def progress(self) -> float:
+        """Training progress in [0, 1]: the value set, else ``step / total_steps``, else 0."""
+        if self._progress is not None:
+            return self._progress
+        if self.config.total_steps:
+            return min(self.step / self.config.total_steps, 1.0)
+        return 0.0
+
+    @progress.setter
+    def progress(self, value: float | None) -> None:
+        if value is not None and not (_is_real(value) and 0 <= value <= 1):
+            raise ValueError(f"progress: expected None or a float in [0, 1], got {value!r}")
+        self._progress = None if value is None else float(value)
+
+    @property
+    def ema_decay(self) -> float:
+        """The EMA decay the next :meth:`update_target` uses."""
+        return self.config.ema_decay(self.progress)
+
+    # ---- the consistency function ------------------------------------------------------------
+    def _time(self, n: Tensor, like: Tensor) -> Tensor:
+        return self.schedule.t_model(n, device=like.device, dtype=like.dtype)  # (B,)
+
+    def consistency(
+        self, net: nn.Module, x: Tensor, n: Tensor, cond: Conditioning, who: str = "student"
+    ) -> Tensor:
+        """``f(x, n) = c_skip x + c_out F(x, t_model(n))`` for (B,) positions ``n``: (B, ...).
+
+        ``net`` may be DDP-wrapped: attributes are read from the inner module, the forward
+        runs through the wrapper.
+        """
+        inner = unwrap(net)
+        call: Any = _ForwardThrough(net) if inner is not net else net
+        prepared = self.adapter.prepare_condition(inner, cond)
+        raw = self.adapter.denoise_prepared(call, x, self._time(n, x), prepared)  # (B, ...)
+        if isinstance(call, _ForwardThrough) and not call.called:
+            raise RuntimeError(
+                f"adapter {self.adapter.name!r}: denoise_prepared did not call the policy "
+                "itself, so a DDP-wrapped student would not sync gradients; call `policy(...)` "
+                "in the adapter"
+            )
+        check_denoiser_output(x, raw, who)
+        sigma_data = float(self.config.sigma_data)  # type: ignore[arg-type]
+        c_skip, c_out = self.schedule.boundary_scalings(
+            n.to(x.device), sigma_data, self.config.time_scale, dtype=x.dtype
+        )
+        shape = (-1,) + (1,) * (x.ndim - 1)
+        c_skip, c_out = c_skip.reshape(shape), c_out.reshape(shape)  # (B, 1, ..) each
+        return c_skip * x + c_out * raw  # (B, ...)
+
+    def _teacher_denoiser(self, cond: Conditioning) -> Callable[[Tensor, Any], Tensor]:
+        def make(prepared: Conditioning) -> Callable[[Tensor, Any], Tensor]:
+            def denoise(x: Tensor, n: Any) -> Tensor:
+                n = torch.as_tensor(n, device=x.device)
+                if n.ndim == 0:
+                    n = n.expand(x.shape[0])
+                out = self.adapter.denoise_prepared(self.teacher, x, self._time(n, x), prepared)
+                return check_denoiser_output(x, out, "teacher")  # (B, ...)
+
+            return denoise
+
+        fn = make(self.adapter.prepare_condition(self.teacher, cond))
+        if self.config.guidance_scale is not None:
+            assert self.uncond is not None
+            un = make(self.adapter.prepare_condition(self.teacher, self.uncond(cond)))
+            fn = guided(fn, un, self.config.guidance_scale)
+        return fn
+
+    def _generator(self, device: torch.device) -> torch.Generator:
+        gen = self._generators.get(device)
+        if gen is None:
+            gen = self._generators[device] = torch.Generator(device=device)
+        gen.manual_seed(_mix_seed(self.config.seed, _rank(), self.draws))
+        self.draws += 1
+        return gen
+
+    # ---- the loss ----------------------------------------------------------------------------
+    def loss(self, batch: Mapping[str, Any]) -> Tensor:
+        """Consistency-distillation loss of one batch ``{"action": (B, ...), "cond": {...}}``."""
+        if not isinstance(batch, Mapping) or "action" not in batch or "cond" not in batch:
+            got = sorted(batch) if isinstance(batch, Mapping) else type(batch).__name__
+            raise ValueError(f"batch: expected a dict with keys 'action' and 'cond', got {got}")
+        x0, cond = batch["action"], batch["cond"]
+        if not isinstance(x0, Tensor) or x0.ndim < 2 or not x0.is_floating_point():
+            raise ValueError(
+                "batch['action']: expected a float tensor (B, *action_shape), got "
+                f"{tuple(x0.shape) if isinstance(x0, Tensor) else type(x0).__name__}"
+            )
+        if not isinstance(cond, Mapping):
+            raise TypeError(f"batch['cond']: expected a dict, got {type(cond).__name__}")
+        b, k = x0.shape[0], self.skip
+        gen = self._generator(x0.device)
+        j = torch.randint(0, len(self.grid) - 1, (b,), generator=gen, device=x0.device)  # (B,)
+        n, n_up = j * k, (j + 1) * k  # (B,) positions
+        noise = torch.randn(x0.shape, generator=gen, device=x0.device, dtype=x0.dtype)
+        x_up = self.schedule.add_noise(x0, noise, n_up)  # (B, ...)
+        pred = self.consistency(self.student, x_up, n_up, cond, "student")  # (B, ...)
+        with torch.no_grad():
+            with _eval_mode(self.teacher):
+                x_hat = self.solver.step(
+                    self._teacher_denoiser(cond), self.schedule, x_up, n_up, n
+                )  # (B, ...)
+            self.target.eval()
+            target = self.consistency(self.target, x_hat, n, cond, "target")  # (B, ...)
+        return self.distance(pred, target)
+
+    def distance(self, pred: Tensor, target: Tensor) -> Tensor:
+        """The configured distance, averaged over the batch (a scalar)."""
+        diff = (pred - target.detach()).flatten(1)  # (B, D)
+        if self.config.loss == "l2":
+            return diff.pow(2).mean()
+        c = self.config.huber_c
+        if c is None:
+            c = 0.00054 * math.sqrt(diff.shape[1])
+        return (torch.sqrt(diff.pow(2).sum(1) + c * c) - c).mean()
+
+    # ---- EMA -----------------------------------------------------------------------------------
+    @torch.no_grad()
+    def update_target(self) -> float:
+        """``target = mu target + (1 - mu) student`` (buffers copied); returns ``mu``."""
+        mu = self.ema_decay
+        tgt = dict(self.target.named_parameters())
+        src = dict(self.student_module.named_parameters())
+        if tgt.keys() != src.keys() or any(tgt[k].shape != v.shape for k, v in src.items()):
+            raise RuntimeError(
+                "target: its parameters no longer match the student's (was the student pruned "
+                "after the distiller was built?); build the distiller after pruning"
+            )
+        for name, p in src.items():
+            tgt[name].lerp_(p.detach(), 1.0 - mu)
+        tbuf = dict(self.target.named_buffers())
+        for name, buf in self.student_module.named_buffers():
+            if name in tbuf:
+                tbuf[name].copy_(buf)
+        self.step += 1
+        return mu
+
+    # ---- sampling ----------------------------------------------------------------------------
+    def sampler(self, nfe: int, use_target: bool = True) -> ConsistencySampler:
+        """A :class:`~policyprune.sampling.ConsistencySampler` on the EMA target (or student).
+
+        >>> # d.sampler(nfe=4).sample({"cond": cond})
+        """
+        policy = self.target if use_target else self.student_module
+        return ConsistencySampler(
+            policy,
+            self.adapter,
+            self.schedule,
+            nfe,
+            skip=self.skip,
+            sigma_data=self.config.sigma_data,
+            time_scale=self.config.time_scale,
+        )
+
+    # ---- state -------------------------------------------------------------------------------
+    def _meta(self) -> dict[str, Any]:
+        return {
+            "format": FORMAT,
+            "step": self.step,
+            "draws": self.draws,
+            "progress": self._progress,
+            "config": self.user_config.to_dict(),
+        }
+
+    def state_dict(self) -> dict[str, Any]:
+        """``{"student": ..., "target": ..., "meta": {step, draws, progress, config}}``."""
+        return {
+            "student": self.student_module.state_dict(),
+            "target": self.target.state_dict(),
+            "meta": self._meta(),
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restore :meth:`state_dict`'s output (strict for both networks)."""
+        missing = [k for k in ("student", "target", "meta") if k not in state]
+        if missing:
+            raise ValueError(f"state: missing keys {missing}, got {sorted(state)}")
+        meta = state["meta"]
+        if meta.get("format") != FORMAT:
+            raise ValueError(
+                f"state['meta']['format']: expected {FORMAT!r}, got {meta.get('format')!r}"
+            )
+        saved = meta.get("config", {})
+        if saved != self.user_config.to_dict():
+            diff = sorted(k for k in saved if saved.get(k) != self.user_config.to_dict().get(k))
+            warnings.warn(
+                f"loading a distiller state saved with a different config (fields {diff})",
+                stacklevel=2,
+            )
+        self.student_module.load_state_dict(state["student"])
+        self.target.load_state_dict(state["target"])
+        self.step = int(meta["step"])
+        self.draws = int(meta["draws"])
+        self._progress = meta.get("progress")
+
+    def save(self, path: str | os.PathLike, optimizer: torch.optim.Optimizer | None = None) -> None:
+        """Write student, target, counters, config (and optionally the optimizer state) to one
+        safetensors file, atomically (temporary file + ``os.replace``); no pickle."""
+        from safetensors.torch import save_file
+
+        state = self.state_dict()
+        tensors: dict[str, Tensor] = {}
+        for part in ("student", "target"):
+            for key, value in state[part].items():
+                tensors[f"{part}.{key}"] = _plain(value, f"{part}.{key}")
+        metadata = {"format": FORMAT, "meta": json.dumps(state["meta"])}
+        if optimizer is not None:
+            opt_meta, opt_tensors = _flatten_optimizer(optimizer)
+            tensors.update(opt_tensors)
+            metadata["optimizer"] = json.dumps(opt_meta)
+        _atomic_write(Path(path), lambda tmp: save_file(tensors, str(tmp), metadata=metadata))
+
+    def load(self, path: str | os.PathLike, optimizer: torch.optim.Optimizer | None = None) -> None:
+        """Restore :meth:`save`'s file (and the optimizer state, when saved and given)."""
+        from safetensors import safe_open
+
+        with safe_open(str(path), framework="pt") as f:
+            metadata = f.metadata() or {}
+            if metadata.get("format") != FORMAT:
+                raise ValueError(
+                    f"{path}: expected a {FORMAT!r} safetensors file, got format "
+                    f"{metadata.get('format')!r}"
+                )
+            tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118
+        state: dict[str, Any] = {"student": {}, "target": {}, "meta": json.loads(metadata["meta"])}
+        for key, value in tensors.items():
+            part, _, name = key.partition(".")
+            if part in ("student", "target"):
+                state[part][name] = value
+        self.load_state_dict(state)
+        if optimizer is not None:
+            if "optimizer" not in metadata:
+                raise ValueError(f"{path}: holds no optimizer state (saved without optimizer=)")
+            optimizer.load_state_dict(
+                _unflatten_optimizer(json.loads(metadata["optimizer"]), tensors)
+            )
+
+
+# ---- safetensors helpers -------------------------------------------------------------------------
+def _plain(value: Any, key: str) -> Tensor:
+    if not isinstance(value, Tensor):
+        raise TypeError(f"{key}: only tensors can be saved, got {type(value).__name__}")
+    # clone: safetensors refuses tensors sharing storage (tied weights, views).
+    return value.detach().cpu().contiguous().clone()
+
+
+def _flatten_optimizer(
+    optimizer: torch.optim.Optimizer,
+) -> tuple[dict[str, Any], dict[str, Tensor]]:
+    sd = optimizer.state_dict()
+    tensors: dict[str, Tensor] = {}
+    state_meta: dict[str, dict[str, Any]] = {}
+    for pid, entries in sd["state"].items():
+        state_meta[str(pid)] = {}
+        for name, value in entries.items():
+            if isinstance(value, Tensor):
+                key = f"optimizer.{pid}.{name}"
+                tensors[key] = _plain(value, key)
+                state_meta[str(pid)][name] = {"tensor": key}
+            else:
+                state_meta[str(pid)][name] = {"value": value}
+    try:
+        json.dumps(sd["param_groups"])
+        json.dumps(state_meta)
+    except TypeError as err:
+        raise TypeError(f"optimizer state: not JSON-serialisable ({err})") from None
+    return {"param_groups": sd["param_groups"], "state": state_meta}, tensors
+
+
+def _unflatten_optimizer(meta: dict[str, Any], tensors: dict[str, Tensor]) -> dict[str, Any]:
+    state = {
+        int(pid): {
+            name: tensors[v["tensor"]] if "tensor" in v else v["value"]
+            for name, v in entries.items()
+        }
+        for pid, entries in meta["state"].items()
+    }
+    # JSON turned tuples (Adam's betas) into lists; give them back.
+    groups = [
+        {k: (tuple(v) if isinstance(v, list) and k != "params" else v) for k, v in g.items()}
+        for g in meta["param_groups"]
+    ]
+    return {"state": state, "param_groups": groups}
+
+
+def _atomic_write(path: Path, write: Callable[[Path], Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+# ---- reference driver ----------------------------------------------------------------------------
+def _batches_forever(batches: Iterable[Any]) -> Iterator[Any]:
+    while True:
+        seen = False
+        for batch in batches:
+            seen = True
+            yield batch
+        if not seen or iter(batches) is batches:
+            raise ValueError(
+                "batches: ran out (pass a re-iterable such as a DataLoader, or enough batches)"
+            )
+
+
+def _to_device(obj: Any, device: torch.device | str | None) -> Any:
+    if device is None:
+        return obj
+    if isinstance(obj, Tensor):
+        return obj.to(device, non_blocking=True)
+    if isinstance(obj, Mapping):
+        return {k: _to_device(v, device) for k, v in obj.items()}
+    return obj
+
+
+def distill(
+    distiller: ConsistencyDistiller,
+    batches: Iterable[Mapping[str, Any]],
+    steps: int,
+    optimizer: torch.optim.Optimizer,
+    *,
+    lr_scheduler: Any | None = None,
+    grad_clip: float | None = None,
+    device: torch.device | str | None = None,
+    checkpoint: str | os.PathLike | None = None,
+    checkpoint_every: int | None = None,
+    progress: bool = True,
+    callback: Callable[[int, float], None] | None = None,
+) -> list[float]:
+    """Reference loop: ``steps`` optimizer steps of ``loss -> backward -> step -> update_target``.
+
+    Batches are cycled (re-iterated) as needed. Without ``total_steps`` in the config and no
+    progress set by hand, progress is counted over this call's ``steps``. ``checkpoint`` is
+    written (with the optimizer state) every ``checkpoint_every`` steps and at the end. A rich
+    progress bar shows loss and EMA decay (rank 0 only). Returns the per-step losses.
+
+    >>> # losses = distill(d, loader, 1000, torch.optim.AdamW(student.parameters(), 1e-4))
+    """
+    if not (_is_int(steps) and steps >= 1):
+        raise ValueError(f"steps: expected an int >= 1, got {steps!r}")
+    count_here = distiller.config.total_steps is None and distiller._progress is None
+    params = [p for g in optimizer.param_groups for p in g["params"]]
+    losses: list[float] = []
+    show = progress and _rank() == 0
+    bar_ctx: Any = contextlib.nullcontext()
+    if show:
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        bar_ctx = Progress(
+            TextColumn("[bold]distill"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("loss {task.fields[loss]:.4g}  ema {task.fields[ema]:.4f}"),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+        )
+    it = _batches_forever(batches)
+    with bar_ctx as bar:
+        task = bar.add_task("distill", total=steps, loss=float("nan"), ema=0.0) if show else None
+        for i in range(steps):
+            if count_here:
+                distiller.progress = i / steps
+            batch = _to_device(next(it), device)
+            optimizer.zero_grad(set_to_none=True)
+            loss = distiller.loss(batch)
+            loss.backward()
+            if grad_clip is not None:
+                torch.nn.utils.clip_grad_norm_(params, grad_clip)
+            optimizer.step()
+            if lr_scheduler is not None:
+                lr_scheduler.step()
+            mu = distiller.update_target()
+            value = float(loss.detach())
+            losses.append(value)
+            if callback is not None:
+                callback(distiller.step, value)
+            if show:
+                bar.update(task, advance=1, loss=value, ema=mu)
+            due = checkpoint_every and (i + 1) % checkpoint_every == 0
+            if checkpoint is not None and due and _rank() == 0:
+                distiller.save(checkpoint, optimizer)
+    if checkpoint is not None and _rank() == 0:
+        distiller.save(checkpoint, optimizer)
+    return losses
+
+
+__all__ = [
+    "ConsistencyDistiller",
+    "DistillConfig",
+    "distill",
+    "unwrap",
+]

@@ -1,0 +1,337 @@
+"""Samplers as ``nn.Module`` s with one interface, so export can wrap any of them.
+
+``sampler(noise, cond, step_noise=None) -> actions``:
+
+* ``noise``: (B, *action_shape) initial noise (scaled by the schedule: x1 for DDPM, sigma_max
+  for EDM);
+* ``cond``: the adapter's conditioning dict; :meth:`Adapter.prepare_condition` runs once per
+  call, :meth:`Adapter.denoise_prepared` once per network evaluation;
+* ``step_noise``: (nfe - 1, B, *action_shape) fresh noise for the stochastic steps
+  (consistency re-noising, DDPM ancestral noise); ``None`` draws it with ``torch.randn``.
+  Deterministic samplers (``needs_step_noise = False``) ignore it.
+
+Every time value and coefficient is a python float fixed at construction and the step loop is
+unrolled over a fixed list, so ``torch.export`` / ONNX (dynamo) trace one straight graph. Put the
+policy in eval mode before sampling or exporting.
+
+Classes: :class:`ConsistencySampler` (multistep consistency sampling of a distilled student),
+:class:`DDIMSampler`, :class:`DDPMSampler` (discrete teachers), :class:`EDMSampler` (EDM teachers,
+Euler or Heun).
+
+Example:
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> from policyprune import get_adapter
+    >>> from policyprune.schedules import DiscreteSchedule
+    >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=1,
+    ...     n_head=2, n_emb=16, causal_attn=True).eval()
+    >>> s = DDIMSampler(m, get_adapter(m), DiscreteSchedule.make(100), nfe=4)
+    >>> s.sample({"cond": torch.zeros(3, 2, 4)}).shape
+    torch.Size([3, 8, 2])
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from .adapter import Adapter, Conditioning, check_denoiser_output
+from .schedules import DiscreteSchedule, EDMSchedule, Schedule
+from .solvers import DDIMSolver, EulerSolver, HeunSolver, ODESolver, default_skip
+
+
+def check_kinds(adapter: Adapter, schedule: Schedule) -> None:
+    """Raise when the adapter's time kind and the schedule's kind differ.
+
+    >>> from policyprune.adapters.dpt import DPTAdapter
+    >>> check_kinds(DPTAdapter(), DiscreteSchedule.make(100))
+    """
+    if adapter.time_kind != schedule.kind:
+        raise ValueError(
+            f"schedule: adapter {adapter.name!r} takes time_kind={adapter.time_kind!r}, "
+            f"expected a {adapter.time_kind} schedule, got {type(schedule).__name__} "
+            f"(kind {schedule.kind!r})"
+        )
+
+
+class Sampler(nn.Module):
+    """Base class: holds the policy, adapter, schedule and the fixed step list."""
+
+    #: number of solver steps (network evaluations, except Heun: see ``network_calls``).
+    nfe: int
+    #: whether ``forward`` consumes ``step_noise``.
+    needs_step_noise: bool = False
+
+    def __init__(self, policy: nn.Module, adapter: Adapter, schedule: Schedule, nfe: int) -> None:
+        super().__init__()
+        check_kinds(adapter, schedule)
+        self.policy = policy
+        self.adapter = adapter
+        self.schedule = schedule
+        self.nfe = nfe
+        # Adapters draw random example inputs to read the shape; keep the caller's RNG intact.
+        with torch.random.fork_rng(devices=[]):
+            self.action_shape: tuple[int, ...] = tuple(adapter.action_shape(policy))
+        self._long_time = schedule.kind == "discrete"
+
+    @property
+    def network_calls(self) -> int:
+        """Denoiser evaluations per call of :meth:`forward`."""
+        return self.nfe
+
+    def step_noise_shape(self, batch: int) -> tuple[int, ...]:
+        """``(nfe - 1, batch, *action_shape)``; ``(0, batch, ...)`` when no step noise is used.
+
+        >>> # DDIMSampler(...).step_noise_shape(2) == (0, 2, 8, 2)
+        """
+        k = self.nfe - 1 if self.needs_step_noise else 0
+        return (k, batch, *self.action_shape)
+
+    def _time(self, noise: Tensor, value: float) -> Tensor:
+        # A (B,) constant: an int64 DDPM timestep or a float sigma in the sample's dtype.
+        if self._long_time:
+            return noise.new_full((noise.shape[0],), int(value), dtype=torch.long)
+        return noise.new_full((noise.shape[0],), float(value))
+
+    def _denoise(self, x: Tensor, value: float, prepared: Conditioning) -> Tensor:
+        out = self.adapter.denoise_prepared(self.policy, x, self._time(x, value), prepared)
+        return check_denoiser_output(x, out, type(self).__name__ + " policy")  # (B, *A)
+
+    def _check_noise(self, noise: Tensor, step_noise: Tensor | None) -> None:
+        if tuple(noise.shape[1:]) != self.action_shape:
+            raise ValueError(
+                f"noise: expected shape (B, {', '.join(map(str, self.action_shape))}), "
+                f"got {tuple(noise.shape)}"
+            )
+        if step_noise is not None and self.needs_step_noise:
+            want = (self.nfe - 1, *self.action_shape)
+            got = (step_noise.shape[0], *step_noise.shape[2:])
+            if step_noise.ndim != len(self.action_shape) + 2 or tuple(got) != want:
+                raise ValueError(
+                    f"step_noise: expected shape ({self.nfe - 1}, B, "
+                    f"{', '.join(map(str, self.action_shape))}), got {tuple(step_noise.shape)}"
+                )
+
+    def _step_noise(self, step_noise: Tensor | None, i: int, like: Tensor) -> Tensor:
+        return torch.randn_like(like) if step_noise is None else step_noise[i]  # (B, *A)
+
+    def forward(
+        self, noise: Tensor, cond: Conditioning, step_noise: Tensor | None = None
+    ) -> Tensor:
+        """Actions (B, *action_shape) from initial ``noise`` (B, *action_shape)."""
+        raise NotImplementedError
+
+    @torch.no_grad()
+    def sample(
+        self,
+        cond: Conditioning,
+        generator: torch.Generator | None = None,
+        batch: int | None = None,
+    ) -> Tensor:
+        """Draw noise (and step noise) and run :meth:`forward`; ``batch`` defaults to the
+        first tensor entry of ``cond``."""
+        if batch is None:
+            tensors = [v for v in cond.values() if isinstance(v, Tensor)]
+            if not tensors:
+                raise ValueError("batch: cond has no tensor entry; pass batch=")
+            batch = int(tensors[0].shape[0])
+        param = next(iter(self.policy.parameters()), None)
+        device = param.device if param is not None else torch.device("cpu")
+        dtype = param.dtype if param is not None else torch.float32
+
+        def randn(shape: tuple[int, ...]) -> Tensor:
+            gdev = generator.device if generator is not None else device
+            return torch.randn(shape, generator=generator, device=gdev, dtype=dtype).to(device)
+
+        noise = randn((batch, *self.action_shape))
+        step_noise = randn(self.step_noise_shape(batch)) if self.needs_step_noise else None
+        return self(noise, cond, step_noise)
+
+    def extra_repr(self) -> str:
+        return f"nfe={self.nfe}, schedule={self.schedule!r}"
+
+
+class ConsistencySampler(Sampler):
+    """Multistep consistency sampling: ``x0 = f(x_t, t)``, re-noise to the next time, repeat.
+
+    ``f = c_skip(t) x + c_out(t) F(x, t)`` with ``F`` the policy's raw output read as an x0
+    prediction (see :mod:`policyprune.distill`). Times are ``nfe`` points of the training grid
+    (skip ``skip``), the largest first, evenly spread. The last step returns ``x0`` itself (the
+    authors' released code returned the re-noised sample instead).
+
+    Args:
+        policy: the distilled network (the EMA target or the student).
+        adapter: its adapter.
+        schedule: the distillation schedule.
+        nfe: network evaluations, in ``[1, num_steps / skip]``.
+        skip: the distillation skip interval (default as :func:`policyprune.solvers.default_skip`).
+        sigma_data, time_scale: the boundary scalings' parameters (as in ``DistillConfig``).
+
+    >>> # sampler = distiller.sampler(nfe=4); actions = sampler.sample(cond)
+    """
+
+    needs_step_noise = True
+
+    def __init__(
+        self,
+        policy: nn.Module,
+        adapter: Adapter,
+        schedule: Schedule,
+        nfe: int,
+        *,
+        skip: int | None = None,
+        sigma_data: float | None = None,
+        time_scale: float | None = None,
+    ) -> None:
+        super().__init__(policy, adapter, schedule, nfe)
+        self.skip = default_skip(schedule) if skip is None else skip
+        sd = schedule.default_sigma_data if sigma_data is None else sigma_data
+        self.positions = schedule.sampling_positions(nfe, self.skip)
+        self._init_scale = schedule.init_noise_scale(self.positions[0])
+        # (t, c_skip, c_out, a_next, b_next) per step, python floats.
+        self._steps: list[tuple[Any, float, float, float, float]] = []
+        for i, n in enumerate(self.positions):
+            c_skip, c_out = schedule.boundary_values(n, sd, time_scale)
+            nxt = self.positions[i + 1] if i + 1 < nfe else 0
+            a, b = schedule.noise_values(nxt)
+            self._steps.append((schedule.t_value(n), c_skip, c_out, a, b))
+
+    def forward(
+        self, noise: Tensor, cond: Conditioning, step_noise: Tensor | None = None
+    ) -> Tensor:
+        self._check_noise(noise, step_noise)
+        prepared = self.adapter.prepare_condition(self.policy, cond)
+        x = noise * self._init_scale  # (B, *A)
+        last = len(self._steps) - 1
+        for i, (t, c_skip, c_out, a, b) in enumerate(self._steps):
+            x0 = c_skip * x + c_out * self._denoise(x, t, prepared)  # (B, *A)
+            if i == last:
+                return x0  # the clean estimate, not a re-noised sample
+            x = a * x0 + b * self._step_noise(step_noise, i, x0)  # (B, *A) at the next time
+        raise AssertionError("unreachable")
+
+
+class _ODESampler(Sampler):
+    """Shared loop of the deterministic teacher samplers."""
+
+    solver: ODESolver
+
+    def __init__(self, policy: nn.Module, adapter: Adapter, schedule: Schedule, nfe: int) -> None:
+        super().__init__(policy, adapter, schedule, nfe)
+        self.positions = schedule.sampling_positions(nfe, 1)
+        self._pairs = list(zip(self.positions, self.positions[1:] + [0]))
+        self._init_scale = schedule.init_noise_scale(self.positions[0])
+
+    def forward(
+        self, noise: Tensor, cond: Conditioning, step_noise: Tensor | None = None
+    ) -> Tensor:
+        self._check_noise(noise, step_noise)
+        prepared = self.adapter.prepare_condition(self.policy, cond)
+        schedule = self.schedule
+
+        def denoise(x: Tensor, n: int) -> Tensor:
+            return self._denoise(x, schedule.t_value(n), prepared)  # (B, *A)
+
+        x = noise * self._init_scale  # (B, *A)
+        for n, n_next in self._pairs:
+            x = self.solver.step(denoise, schedule, x, n, n_next)  # (B, *A)
+        return x
+
+
+class DDIMSampler(_ODESampler):
+    """Deterministic DDIM (eta = 0) over ``nfe`` evenly spread timesteps, the last into x0.
+
+    With ``nfe = num_train_timesteps`` it visits every timestep; the ``trailing`` spacing
+    (timesteps 99, 74, 49, 24 for ``nfe = 4`` of 100) starts at the noisiest one.
+
+    >>> # DDIMSampler(policy, adapter, DiscreteSchedule.make(100), nfe=10)
+    """
+
+    def __init__(self, policy: nn.Module, adapter: Adapter, schedule: Schedule, nfe: int) -> None:
+        if not isinstance(schedule, DiscreteSchedule):
+            raise TypeError(f"schedule: expected a DiscreteSchedule, got {type(schedule).__name__}")
+        super().__init__(policy, adapter, schedule, nfe)
+        self.solver = DDIMSolver()
+
+
+class EDMSampler(_ODESampler):
+    """EDM's deterministic sampler on the schedule's sigma grid, then a last step into sigma 0.
+
+    ``solver="heun"`` makes 2 network calls per step except the last (``network_calls``).
+
+    >>> # EDMSampler(policy, adapter, EDMSchedule.exponential(10), nfe=10, solver="euler")
+    """
+
+    def __init__(
+        self,
+        policy: nn.Module,
+        adapter: Adapter,
+        schedule: Schedule,
+        nfe: int,
+        solver: str = "euler",
+    ) -> None:
+        if not isinstance(schedule, EDMSchedule):
+            raise TypeError(f"schedule: expected an EDMSchedule, got {type(schedule).__name__}")
+        solvers = {"euler": EulerSolver, "heun": HeunSolver}
+        if solver not in solvers:
+            raise ValueError(f"solver: expected one of {sorted(solvers)}, got {solver!r}")
+        super().__init__(policy, adapter, schedule, nfe)
+        self.solver = solvers[solver]()
+
+    @property
+    def network_calls(self) -> int:
+        return self.nfe * self.solver.calls - (self.solver.calls - 1)
+
+
+class DDPMSampler(Sampler):
+    """Ancestral DDPM sampling (diffusers' ``DDPMScheduler``, ``fixed_small`` variance) over
+    ``nfe`` evenly spread timesteps; uses ``step_noise`` for the ``nfe - 1`` noisy steps.
+
+    >>> # DDPMSampler(policy, adapter, DiscreteSchedule.make(100), nfe=100)
+    """
+
+    needs_step_noise = True
+
+    def __init__(self, policy: nn.Module, adapter: Adapter, schedule: Schedule, nfe: int) -> None:
+        if not isinstance(schedule, DiscreteSchedule):
+            raise TypeError(f"schedule: expected a DiscreteSchedule, got {type(schedule).__name__}")
+        super().__init__(policy, adapter, schedule, nfe)
+        self.positions = schedule.sampling_positions(nfe, 1)
+        # (t, x0 coeffs, mean coeffs, std) per step, python floats.
+        self._steps: list[tuple[int, tuple[float, float], float, float, float]] = []
+        for i, n in enumerate(self.positions):
+            nxt = self.positions[i + 1] if i + 1 < nfe else 0
+            ab_t, ab_prev = schedule.alpha_bar(n), schedule.alpha_bar(nxt)
+            alpha_t = ab_t / ab_prev
+            beta_t = 1.0 - alpha_t
+            c_x0 = ab_prev**0.5 * beta_t / (1.0 - ab_t)
+            c_xt = alpha_t**0.5 * (1.0 - ab_prev) / (1.0 - ab_t)
+            var = max((1.0 - ab_prev) / (1.0 - ab_t) * beta_t, 1e-20) if nxt > 0 else 0.0
+            self._steps.append((schedule.t_value(n), schedule.x0_coeffs(n), c_x0, c_xt, var**0.5))
+
+    def forward(
+        self, noise: Tensor, cond: Conditioning, step_noise: Tensor | None = None
+    ) -> Tensor:
+        self._check_noise(noise, step_noise)
+        prepared = self.adapter.prepare_condition(self.policy, cond)
+        schedule = self.schedule
+        assert isinstance(schedule, DiscreteSchedule)
+        x = noise  # (B, *A)
+        last = len(self._steps) - 1
+        for i, (t, (a, b), c_x0, c_xt, std) in enumerate(self._steps):
+            x0 = schedule.clip(a * x + b * self._denoise(x, t, prepared))  # (B, *A)
+            x = c_x0 * x0 + c_xt * x  # (B, *A) posterior mean
+            if i < last:
+                x = x + std * self._step_noise(step_noise, i, x)  # (B, *A)
+        return x
+
+
+__all__ = [
+    "ConsistencySampler",
+    "DDIMSampler",
+    "DDPMSampler",
+    "EDMSampler",
+    "Sampler",
+    "check_kinds",
+]
