@@ -23,11 +23,11 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import torch
-from policyprune.adapters.dpt import TransformerForDiffusion
 from rich.console import Console
 from rich.table import Table
 
 import policyprune as pp
+from policyprune.adapters.dpt import TransformerForDiffusion
 from policyprune.distill import ConsistencyDistiller, DistillConfig
 from policyprune.schedules import DiscreteSchedule
 

@@ -25,9 +25,22 @@ from rich.table import Table
 import policyprune as pp
 from policyprune.adapters.dpt import TransformerForDiffusion
 
-PAPER_LOWDIM = dict(input_dim=2, output_dim=2, horizon=16, n_obs_steps=2, cond_dim=20, n_layer=8,
-                    n_head=4, n_emb=256, p_drop_emb=0.0, p_drop_attn=0.01, causal_attn=True,
-                    time_as_cond=True, obs_as_cond=True, n_cond_layers=0)
+PAPER_LOWDIM = dict(
+    input_dim=2,
+    output_dim=2,
+    horizon=16,
+    n_obs_steps=2,
+    cond_dim=20,
+    n_layer=8,
+    n_head=4,
+    n_emb=256,
+    p_drop_emb=0.0,
+    p_drop_attn=0.01,
+    causal_attn=True,
+    time_as_cond=True,
+    obs_as_cond=True,
+    n_cond_layers=0,
+)
 RESULTS = Path(__file__).parent / "results"
 
 
@@ -75,10 +88,19 @@ def main(argv: list[str] | None = None) -> dict:
         "benchmark": "prune_cost",
         "command": "python benchmarks/prune_cost.py " + " ".join(argv or sys.argv[1:]),
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "machine": {"platform": platform.platform(), "processor": platform.processor(),
-                    "torch": torch.__version__, "threads": torch.get_num_threads()},
-        "config": {"model": "DP-T Push-T low-dim paper config", **PAPER_LOWDIM,
-                   "batch": args.batch, "scheme": args.scheme, "repeats": args.repeats},
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor(),
+            "torch": torch.__version__,
+            "threads": torch.get_num_threads(),
+        },
+        "config": {
+            "model": "DP-T Push-T low-dim paper config",
+            **PAPER_LOWDIM,
+            "batch": args.batch,
+            "scheme": args.scheme,
+            "repeats": args.repeats,
+        },
         "plain_step_ms": med["plain"],
         "gated_step_ms": med["gated"],
         "gated_over_plain": med["gated"] / med["plain"],
@@ -87,8 +109,12 @@ def main(argv: list[str] | None = None) -> dict:
     table = Table(title="Joint prune + retrain step cost (DP-T paper config)")
     for col in ("plain step (ms)", "gated step (ms)", "ratio", "SVD scoring (ms)"):
         table.add_column(col, justify="right")
-    table.add_row(f"{med['plain']:.1f}", f"{med['gated']:.1f}",
-                  f"{result['gated_over_plain']:.3f}x", f"{svd_ms:.1f}")
+    table.add_row(
+        f"{med['plain']:.1f}",
+        f"{med['gated']:.1f}",
+        f"{result['gated_over_plain']:.3f}x",
+        f"{svd_ms:.1f}",
+    )
     Console().print(table)
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "prune_cost.json").write_text(json.dumps(result, indent=2) + "\n")

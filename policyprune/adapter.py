@@ -221,7 +221,9 @@ class Adapter:
         kept = [container[i] for i in sorted(keep)]
         parent_path, _, attr = group.container.rpartition(".")
         parent = get_submodule(policy, parent_path)
-        rebuilt = nn.Sequential(*kept) if isinstance(container, nn.Sequential) else nn.ModuleList(kept)
+        rebuilt = (
+            nn.Sequential(*kept) if isinstance(container, nn.Sequential) else nn.ModuleList(kept)
+        )
         setattr(parent, attr, rebuilt)
         self.on_depth_changed(policy, group, len(kept))
 

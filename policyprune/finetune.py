@@ -125,16 +125,30 @@ def prune_and_finetune(
     opt = optimizer(gates.param_groups(lr=lr, weight_decay=weight_decay))
     denom = max(prune_steps - 1, 1)
     prune_losses = _train(
-        policy, loss_fn, batches, opt, prune_steps, "prune (joint gates + weights)", progress,
-        on_step=lambda s: gates.step(s / denom), clip_grad=clip_grad,
+        policy,
+        loss_fn,
+        batches,
+        opt,
+        prune_steps,
+        "prune (joint gates + weights)",
+        progress,
+        on_step=lambda s: gates.step(s / denom),
+        clip_grad=clip_grad,
     )
     pruned, result = finalize(policy, gates)
     finetune_losses: list[float] = []
     if finetune_steps:
-        opt = optimizer([{"params": list(pruned.parameters()), "lr": lr,
-                          "weight_decay": weight_decay}])
+        opt = optimizer(
+            [{"params": list(pruned.parameters()), "lr": lr, "weight_decay": weight_decay}]
+        )
         finetune_losses = _train(
-            pruned, loss_fn, batches, opt, finetune_steps, "fine-tune (pruned)", progress,
+            pruned,
+            loss_fn,
+            batches,
+            opt,
+            finetune_steps,
+            "fine-tune (pruned)",
+            progress,
             clip_grad=clip_grad,
         )
     return PruneRun(pruned, result, prune_losses, finetune_losses)

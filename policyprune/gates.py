@@ -116,7 +116,7 @@ class GateSet(nn.Module):
         self.config = config
         self.adapter_name = adapter_name
         self.scores = dict(scores)
-        self.logits = nn.ParameterList([nn.Parameter(l.clone().float()) for l in init_logits])
+        self.logits = nn.ParameterList([nn.Parameter(lg.clone().float()) for lg in init_logits])
         for i, run in enumerate(self.runs):
             self.register_buffer(f"masks_{i}", run.masks(), persistent=False)  # (C, M)
         # Progress is state: a resumed run continues the anneal where it stopped.
@@ -150,7 +150,7 @@ class GateSet(nn.Module):
     # ---- masks ----------------------------------------------------------------------------
     def best_choice(self) -> list[int]:
         """Index of the highest-logit mask of each run."""
-        return [int(l.detach().argmax()) for l in self.logits]
+        return [int(lg.detach().argmax()) for lg in self.logits]
 
     def best_masks(self) -> list[Tensor]:
         """The argmax keep-mask (M,) of each run."""
@@ -158,9 +158,7 @@ class GateSet(nn.Module):
 
     def probabilities(self) -> list[Tensor]:
         """Softmax over masks of ``logits * scaling / tau`` at the current progress."""
-        return [
-            torch.softmax(l.detach() * self.scaling / self.tau, dim=0) for l in self.logits
-        ]
+        return [torch.softmax(lg.detach() * self.scaling / self.tau, dim=0) for lg in self.logits]
 
     def sample_masks(self, batch: int) -> list[Tensor]:
         """Per-sample block masks (B, M) of every run for one denoiser call."""
@@ -191,7 +189,9 @@ class GateSet(nn.Module):
             forced = [torch.as_tensor(m, dtype=torch.float32) for m in masks]
             for run, m in zip(self.runs, forced):
                 if m.shape != (run.m,):
-                    raise ValueError(f"mask for {run.key}: expected shape ({run.m},), got {tuple(m.shape)}")
+                    raise ValueError(
+                        f"mask for {run.key}: expected shape ({run.m},), got {tuple(m.shape)}"
+                    )
         previous, self._override = self._override, forced
         try:
             yield
@@ -261,8 +261,9 @@ class GateSet(nn.Module):
         return groups
 
 
-def init_logits(runs: Sequence[NMGroup], paths: Mapping[tuple[str, int], str],
-                scores: Mapping[str, float]) -> list[Tensor]:
+def init_logits(
+    runs: Sequence[NMGroup], paths: Mapping[tuple[str, int], str], scores: Mapping[str, float]
+) -> list[Tensor]:
     """Logit of each mask = sum of the normalised scores of the blocks it keeps (per run)."""
     logits = []
     for run in runs:

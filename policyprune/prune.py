@@ -115,7 +115,9 @@ def gate_result(policy: nn.Module, gates: GateSet | None = None) -> PruneResult:
     )
 
 
-def apply_prune(policy: nn.Module, result: PruneResult, adapter: Adapter | None = None) -> nn.Module:
+def apply_prune(
+    policy: nn.Module, result: PruneResult, adapter: Adapter | None = None
+) -> nn.Module:
     """Cut ``policy`` (unpruned, same architecture) in place to ``result.kept``; returns it."""
     adapter = adapter or get_adapter(result.adapter)
     groups = {g.name: g for g in adapter.block_groups(policy)}
@@ -136,9 +138,7 @@ def apply_prune(policy: nn.Module, result: PruneResult, adapter: Adapter | None 
     return policy
 
 
-def finalize(
-    policy: nn.Module, gates: GateSet | None = None
-) -> tuple[nn.Module, PruneResult]:
+def finalize(policy: nn.Module, gates: GateSet | None = None) -> tuple[nn.Module, PruneResult]:
     """Turn the learned gates into a physically pruned copy of ``policy``.
 
     The gates are removed from ``policy`` (so a second call is an error); ``policy`` keeps its
@@ -155,7 +155,10 @@ def finalize(
 
 
 def selection_result(
-    policy: nn.Module, scheme: Any, method: str = "svd", adapter: Adapter | str | None = None,
+    policy: nn.Module,
+    scheme: Any,
+    method: str = "svd",
+    adapter: Adapter | str | None = None,
     **score_kwargs: Any,
 ) -> PruneResult:
     """Score-only selection (no learning): each run keeps its N highest-scoring blocks.
@@ -168,8 +171,9 @@ def selection_result(
     adapter = adapter if isinstance(adapter, Adapter) else get_adapter(adapter or policy)
     groups = adapter.block_groups(policy)
     runs = plan_scheme(scheme, groups)
-    scores = score_blocks(policy, adapter, method, groups=sorted({r.group for r in runs}),
-                          **score_kwargs)
+    scores = score_blocks(
+        policy, adapter, method, groups=sorted({r.group for r in runs}), **score_kwargs
+    )
     paths = {(g.name, b.index): b.path for g in groups for b in g.blocks}
     kept: dict[str, list[int]] = {g.name: list(range(len(g))) for g in groups}
     for g in {r.group for r in runs}:

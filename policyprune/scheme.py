@@ -26,7 +26,6 @@ import math
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Union
 
 import torch
 from torch import Tensor
@@ -34,7 +33,7 @@ from torch import Tensor
 from .adapter import BlockGroup
 
 NM = tuple[int, int]
-SchemeLike = Union[str, Sequence[NM], Mapping[str, Union[str, Sequence[NM]]]]
+SchemeLike = str | Sequence[NM] | Mapping[str, str | Sequence[NM]]
 
 _NM_RE = re.compile(r"^\s*(\d+)\s*:\s*(\d+)\s*$")
 _PAPER_RE = re.compile(r"^\s*[dD](\d+)\s*/\s*(\d+)\s*-\s*(\d+)\s*$")
@@ -112,8 +111,10 @@ def parse_runs(spec: str | Sequence[NM]) -> tuple[list[NM], bool, int | None]:
             f"scheme: expected 'N:M' (e.g. '2:8'), a paper name 'Dk/N-M' (e.g. 'D4/2-4') or a "
             f"list of (N, M) pairs, got {spec!r}"
         )
-    if isinstance(spec, Sequence) and spec and all(
-        isinstance(p, Sequence) and not isinstance(p, str) and len(p) == 2 for p in spec
+    if (
+        isinstance(spec, Sequence)
+        and spec
+        and all(isinstance(p, Sequence) and not isinstance(p, str) and len(p) == 2 for p in spec)
     ):
         runs = [(p[0], p[1]) for p in spec]
         for n, mm in runs:

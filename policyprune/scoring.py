@@ -24,9 +24,9 @@ Example:
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
-from typing import Iterator, Literal
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
@@ -70,7 +70,9 @@ def svd_residual(
 
 def _check_finite(name: str, w: Tensor) -> None:
     if w.ndim != 2:
-        raise ValueError(f"scored matrix {name!r}: expected a 2-D weight, got shape {tuple(w.shape)}")
+        raise ValueError(
+            f"scored matrix {name!r}: expected a 2-D weight, got shape {tuple(w.shape)}"
+        )
     if not torch.isfinite(w).all():
         bad = int((~torch.isfinite(w)).sum())
         raise ValueError(
@@ -99,9 +101,7 @@ def _blocks(policy: nn.Module, adapter: Adapter, groups: Sequence[str] | None) -
     return [b for g in all_groups if groups is None or g.name in groups for b in g.blocks]
 
 
-def _matrix_score(
-    policy: nn.Module, adapter: Adapter, block: Block, fn, **kw
-) -> float:
+def _matrix_score(policy: nn.Module, adapter: Adapter, block: Block, fn, **kw) -> float:
     mats = adapter.score_matrices(policy, block)
     if not mats:
         raise ValueError(f"block {block.path!r}: the adapter lists no matrices to score")

@@ -12,11 +12,10 @@ import torch
 from torch import nn
 
 import policyprune as pp
+from conftest import FIXTURES, tiny_dpt
 from policyprune.adapter import Adapter, split_packed_qkv
 from policyprune.adapters.dpt import DPTAdapter, TransformerForDiffusion
 from policyprune.generic import GenericAdapter
-
-from conftest import FIXTURES, tiny_dpt
 
 
 def test_dpt_discovery_groups_paths_and_matrices():
@@ -28,7 +27,8 @@ def test_dpt_discovery_groups_paths_and_matrices():
     assert [b.path for b in dec.blocks] == [f"decoder.layers.{i}" for i in range(4)]
     mats = adapter.score_matrices(m, dec.blocks[2])
     assert sorted(mats) == sorted(
-        [f"{a}.{p}" for a in ("self_attn", "multihead_attn") for p in "qkv"] + ["linear1", "linear2"]
+        [f"{a}.{p}" for a in ("self_attn", "multihead_attn") for p in "qkv"]
+        + ["linear1", "linear2"]
     )
     assert all(mats[f"self_attn.{p}"].shape == (32, 32) for p in "qkv")
     assert mats["linear1"].shape == (128, 32) and mats["linear2"].shape == (32, 128)
@@ -75,8 +75,10 @@ def test_upstream_like_instance_matches_structurally():
     upstream_cls = type(
         "TransformerForDiffusion",
         (nn.Module,),
-        {"forward": TransformerForDiffusion.forward,
-         "__module__": "diffusion_policy.model.diffusion.transformer_for_diffusion"},
+        {
+            "forward": TransformerForDiffusion.forward,
+            "__module__": "diffusion_policy.model.diffusion.transformer_for_diffusion",
+        },
     )
     up = copy.deepcopy(ours)
     up.__class__ = upstream_cls
@@ -95,7 +97,7 @@ def test_physical_removal_equals_model_built_with_those_layers(keep):
         for k, v in state.items():
             prefix = f"decoder.layers.{old}."
             if k.startswith(prefix):
-                state[f"decoder.layers.{new}.{k[len(prefix):]}"] = v
+                state[f"decoder.layers.{new}.{k[len(prefix) :]}"] = v
     ref.load_state_dict({k: v for k, v in state.items() if k in ref.state_dict()}, strict=True)
     adapter.remove_blocks(m, adapter.block_groups(m)[0], keep)
     assert len(m.decoder.layers) == len(keep) == m.decoder.num_layers
@@ -103,7 +105,8 @@ def test_physical_removal_equals_model_built_with_those_layers(keep):
         torch.testing.assert_close(
             adapter.denoise(m, inp.sample, inp.t, inp.cond),
             adapter.denoise(ref, inp.sample, inp.t, inp.cond),
-            rtol=0, atol=0,
+            rtol=0,
+            atol=0,
         )
 
 
@@ -154,8 +157,10 @@ def test_register_custom_adapter_is_tried_first_when_it_matches():
     try:
         assert pp.get_adapter(Marked()).name == "test-marked"
         with pytest.raises(ValueError, match="already registered"):
+
             class Other(MarkedAdapter):
                 pass
+
             pp.register_adapter(Other)
     finally:
         from policyprune import adapter as registry
@@ -170,8 +175,10 @@ class MadeUpDiT(nn.Module):
         super().__init__()
         self.embed = nn.Linear(3, dim)
         self.stack = nn.Sequential(
-            *[nn.TransformerEncoderLayer(dim, 2, 32, batch_first=True, dropout=0.0)
-              for _ in range(depth)]
+            *[
+                nn.TransformerEncoderLayer(dim, 2, 32, batch_first=True, dropout=0.0)
+                for _ in range(depth)
+            ]
         )
         self.head = nn.Linear(dim, 3)
         self.norms = nn.ModuleList([nn.LayerNorm(dim), nn.LayerNorm(dim)])  # no attention

@@ -288,7 +288,9 @@ def test_guidance():
         )
         return d.loss(_batch()).item(), sum(calls)
 
-    zero_c = lambda cond: {"c": torch.zeros_like(cond["c"])}
+    def zero_c(cond):
+        return {"c": torch.zeros_like(cond["c"])}
+
     plain, n_plain = run(None)
     same, n_guided = run(1.0, zero_c)
     assert (n_plain, n_guided) == (1, 2) and same == pytest.approx(plain, rel=1e-5)

@@ -14,11 +14,11 @@ STEPS = 3
 
 
 def _worker(rank: int, world: int, init_file: str, out_dir: str) -> None:
-    from policyprune.adapters.dpt import TransformerForDiffusion
     from safetensors.torch import save_file
     from torch.nn.parallel import DistributedDataParallel as DDP
 
     from policyprune import get_adapter
+    from policyprune.adapters.dpt import TransformerForDiffusion
     from policyprune.distill import ConsistencyDistiller, DistillConfig
     from policyprune.schedules import DiscreteSchedule
 

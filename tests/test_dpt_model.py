@@ -13,8 +13,9 @@ from typing import Any
 
 import pytest
 import torch
-from policyprune.adapters.dpt.model import SinusoidalPosEmb, TransformerForDiffusion
 from torch import nn
+
+from policyprune.adapters.dpt.model import SinusoidalPosEmb, TransformerForDiffusion
 
 FIXTURES = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures" / "upstream"
 DPT_DIR = FIXTURES / "dpt"

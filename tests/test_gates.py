@@ -6,10 +6,9 @@ import pytest
 import torch
 
 import policyprune as pp
+from conftest import tiny_dpt
 from policyprune.gates import init_logits
 from policyprune.scheme import plan_scheme
-
-from conftest import tiny_dpt
 
 
 def inputs(m, batch=3, seed=0):
@@ -40,7 +39,10 @@ def test_state_dict_keys_unchanged_apart_from_gates_and_removal_restores():
     ref = call(m, inp)
     gates = pp.insert_gates(m, pp.PruneConfig(scheme="2:4"))
     assert list(m.state_dict())[: len(keys)] == keys
-    assert sorted(k for k in m.state_dict() if k not in keys) == ["prune_gates.logits.0", "prune_gates.progress"]
+    assert sorted(k for k in m.state_dict() if k not in keys) == [
+        "prune_gates.logits.0",
+        "prune_gates.progress",
+    ]
     assert any(p is gates.logits[0] for p in m.parameters())
     pp.remove_gates(m)
     assert list(m.state_dict()) == keys

@@ -20,9 +20,8 @@ def _free_port() -> int:
 
 def _worker(rank: int, world: int, port: int, out_dir: str) -> None:
     sys.path.insert(0, str(Path(__file__).parent))
-    from conftest import tiny_dpt
-
     import policyprune as pp
+    from conftest import tiny_dpt
 
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     dist.init_process_group("gloo", rank=rank, world_size=world)
@@ -44,8 +43,10 @@ def _worker(rank: int, world: int, port: int, out_dir: str) -> None:
             loss.backward()
             opt.step()
         torch.save(
-            {"logits": gates.logits[0].detach().clone(),
-             "w": model.decoder.layers[0].linear1.weight.detach().clone()},
+            {
+                "logits": gates.logits[0].detach().clone(),
+                "w": model.decoder.layers[0].linear1.weight.detach().clone(),
+            },
             Path(out_dir) / f"rank{rank}.pt",
         )
     finally:
@@ -59,9 +60,8 @@ def test_gates_identical_across_ddp_ranks(tmp_path):
     assert torch.equal(r0["logits"], r1["logits"])
     assert torch.equal(r0["w"], r1["w"])
     # And they did move (the gates learn under DDP too).
-    from conftest import tiny_dpt
-
     import policyprune as pp
+    from conftest import tiny_dpt
 
     fresh = pp.insert_gates(tiny_dpt(4, seed=0), pp.PruneConfig(scheme="2:4"))
     assert not torch.equal(fresh.logits[0].detach(), r0["logits"])

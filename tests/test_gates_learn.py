@@ -15,7 +15,6 @@ import copy
 import torch
 
 import policyprune as pp
-
 from conftest import tiny_dpt
 
 
@@ -55,6 +54,12 @@ def test_gates_learn_the_right_blocks_against_a_wrong_init():
     # The kept model reproduces the target closely (the weights barely moved at lr 1e-4).
     inp = adapter.example_inputs(pruned, batch=8, generator=gen)
     with torch.no_grad():
-        err = (adapter.denoise(pruned.eval(), inp.sample, inp.t, inp.cond)
-               - adapter.denoise(target_net, inp.sample, inp.t, inp.cond)).abs().max()
+        err = (
+            (
+                adapter.denoise(pruned.eval(), inp.sample, inp.t, inp.cond)
+                - adapter.denoise(target_net, inp.sample, inp.t, inp.cond)
+            )
+            .abs()
+            .max()
+        )
     assert err < 0.1

@@ -7,12 +7,12 @@ import json
 
 import pytest
 import torch
-from conftest import FIXTURES
-from policyprune.adapters.mdtv import MDTVAdapter
-from policyprune.adapters.mdtv.model import GCDenoiser, MDTVTransformer
 from torch import nn
 
 import policyprune as pp
+from conftest import FIXTURES
+from policyprune.adapters.mdtv import MDTVAdapter
+from policyprune.adapters.mdtv.model import GCDenoiser, MDTVTransformer
 from policyprune.scheme import plan_scheme
 from policyprune.scoring import svd_residual
 

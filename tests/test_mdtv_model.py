@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 import torch
+from torch import nn
+
 from policyprune.adapters.mdtv.model import (
     GCDenoiser,
     MDTVDecoderBlock,
@@ -18,7 +20,6 @@ from policyprune.adapters.mdtv.model import (
     MDTVTransformer,
     UnsupportedOptionError,
 )
-from torch import nn
 
 FIXTURES = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures" / "upstream"
 MDTV = FIXTURES / "mdtv"

@@ -8,13 +8,13 @@ import math
 
 import pytest
 import torch
+from torch import nn
+
+import policyprune as pp
 from conftest import FIXTURES
 from policyprune.adapters.mode import MoDEAdapter
 from policyprune.adapters.mode.adapter import routing_sigmas
 from policyprune.adapters.mode.model import GCDenoiser, MoDeDiT
-from torch import nn
-
-import policyprune as pp
 from policyprune.scheme import plan_scheme
 from policyprune.scoring import svd_residual
 

@@ -7,8 +7,9 @@ from pathlib import Path
 
 import pytest
 import torch
-from policyprune.adapters.mode.model import GCDenoiser, MoDeBlock, MoDeDiT
 from torch import nn
+
+from policyprune.adapters.mode.model import GCDenoiser, MoDeBlock, MoDeDiT
 
 FIXTURES = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures" / "upstream"
 MODE = FIXTURES / "mode"

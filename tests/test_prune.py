@@ -8,7 +8,6 @@ import pytest
 import torch
 
 import policyprune as pp
-
 from conftest import tiny_dpt
 
 
@@ -32,7 +31,9 @@ def test_finalize_equals_the_eval_mode_hard_gated_model(scheme):
     expect_kept = pp.prune.gate_result(m).kept
     pruned, result = pp.finalize(m)
     assert result.kept == expect_kept
-    assert len(pruned.decoder.layers) == sum(len(k) for g, k in result.kept.items() if g == "decoder")
+    assert len(pruned.decoder.layers) == sum(
+        len(k) for g, k in result.kept.items() if g == "decoder"
+    )
     assert len(pruned.encoder.layers) == 2  # not pruned
     torch.testing.assert_close(call(pruned.eval(), inp), gated, rtol=0, atol=0)
     assert not hasattr(m, "prune_gates") and len(m.decoder.layers) == 4  # original kept intact
@@ -59,8 +60,16 @@ def test_prune_result_json_is_stable_and_round_trips():
     text = result.to_json()
     assert text == result.to_json()
     data = json.loads(text)
-    assert set(data) == {"adapter", "kept", "original_depth", "probabilities", "scheme", "scores",
-                         "selection", "version"}
+    assert set(data) == {
+        "adapter",
+        "kept",
+        "original_depth",
+        "probabilities",
+        "scheme",
+        "scores",
+        "selection",
+        "version",
+    }
     assert list(data) == sorted(data)
     assert pp.PruneResult.from_json(text) == result
     with pytest.raises(ValueError, match="expected a JSON object with version 1"):

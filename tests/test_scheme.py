@@ -11,7 +11,9 @@ from policyprune.scheme import keep_masks, parse_runs, plan_scheme
 
 
 def group(name: str, n: int) -> BlockGroup:
-    return BlockGroup(name, f"{name}.layers", tuple(Block(f"{name}.layers.{i}", i) for i in range(n)))
+    return BlockGroup(
+        name, f"{name}.layers", tuple(Block(f"{name}.layers.{i}", i) for i in range(n))
+    )
 
 
 DEC8 = group("decoder", 8)
@@ -80,7 +82,9 @@ def test_per_group_schemes_and_group_selection():
     enc, dec = group("encoder", 4), group("decoder", 4)
     planned = plan_scheme({"encoder": "3:4", "decoder": "1:2"}, [enc, dec])
     assert [(r.group, r.start, r.n, r.m) for r in planned] == [
-        ("encoder", 0, 3, 4), ("decoder", 0, 1, 2), ("decoder", 2, 1, 2)
+        ("encoder", 0, 3, 4),
+        ("decoder", 0, 1, 2),
+        ("decoder", 2, 1, 2),
     ]
     assert [r.group for r in plan_scheme("3:4", [enc, dec])] == ["encoder", "decoder"]
     assert [r.group for r in plan_scheme("3:4", [enc, dec], only=["decoder"])] == ["decoder"]

@@ -7,9 +7,8 @@ import pytest
 import torch
 
 import policyprune as pp
-from policyprune.scoring import normalize_scores, svd_rank, svd_residual
-
 from conftest import tiny_dpt
+from policyprune.scoring import normalize_scores, svd_rank, svd_residual
 
 
 def reference_residual(w: np.ndarray, k: int) -> float:
@@ -65,8 +64,12 @@ def test_baselines_behave():
     m = tiny_dpt(4)
     first = pp.score_blocks(m, method="first")
     assert list(first.values()) == sorted(first.values(), reverse=True)
-    assert pp.score_blocks(m, method="random", seed=3) == pp.score_blocks(m, method="random", seed=3)
-    assert pp.score_blocks(m, method="random", seed=3) != pp.score_blocks(m, method="random", seed=4)
+    assert pp.score_blocks(m, method="random", seed=3) == pp.score_blocks(
+        m, method="random", seed=3
+    )
+    assert pp.score_blocks(m, method="random", seed=3) != pp.score_blocks(
+        m, method="random", seed=4
+    )
     # Magnitude grows with the weights of a block.
     with torch.no_grad():
         m.decoder.layers[2].linear1.weight.mul_(10)
@@ -77,8 +80,11 @@ def test_baselines_behave():
 def test_block_influence_detects_a_near_identity_block():
     m = tiny_dpt(3).eval()
     with torch.no_grad():  # block 1 becomes (almost) the identity: zero its residual branches
-        for lin in (m.decoder.layers[1].self_attn.out_proj, m.decoder.layers[1].multihead_attn.out_proj,
-                    m.decoder.layers[1].linear2):
+        for lin in (
+            m.decoder.layers[1].self_attn.out_proj,
+            m.decoder.layers[1].multihead_attn.out_proj,
+            m.decoder.layers[1].linear2,
+        ):
             lin.weight.zero_()
             lin.bias.zero_()
     adapter = pp.get_adapter(m)

@@ -162,8 +162,12 @@ def test_get_solver_defaults_and_errors():
 
 
 def test_guided_combination():
-    cond = lambda x, n: x + 2.0
-    uncond = lambda x, n: x - 1.0
+    def cond(x, n):
+        return x + 2.0
+
+    def uncond(x, n):
+        return x - 1.0
+
     x = torch.zeros(2)
     assert guided(cond, uncond, 1.0)(x, 1).tolist() == [2.0, 2.0]
     assert guided(cond, uncond, 0.0)(x, 1).tolist() == [-1.0, -1.0]

@@ -8,9 +8,8 @@ import pytest
 import torch
 
 import policyprune as pp
-from policyprune.width import prune_mlp_width
-
 from conftest import tiny_dpt
+from policyprune.width import prune_mlp_width
 
 
 def test_width_pruning_keeps_model_runnable_and_exact_when_dropped_units_are_dead():
@@ -32,7 +31,9 @@ def test_width_pruning_keeps_model_runnable_and_exact_when_dropped_units_are_dea
     # GELU(0) = 0, so removing dead units changes nothing.
     torch.testing.assert_close(out, ref, rtol=0, atol=1e-6)
     ep = torch.export.export(m, (inp.sample, inp.t, inp.cond["cond"]))
-    torch.testing.assert_close(ep.module()(inp.sample, inp.t, inp.cond["cond"]), out, atol=1e-5, rtol=0)
+    torch.testing.assert_close(
+        ep.module()(inp.sample, inp.t, inp.cond["cond"]), out, atol=1e-5, rtol=0
+    )
 
 
 def test_width_pruning_bad_ratio():
@@ -49,11 +50,24 @@ def test_prune_and_finetune_driver():
     def loss_fn(model, b):
         return adapter.denoise(model, b.sample, b.t, b.cond).pow(2).mean()
 
-    run = pp.prune_and_finetune(m, loss_fn, batches, pp.PruneConfig(scheme="2:4"),
-                                prune_steps=3, finetune_steps=2, progress=False)
+    run = pp.prune_and_finetune(
+        m,
+        loss_fn,
+        batches,
+        pp.PruneConfig(scheme="2:4"),
+        prune_steps=3,
+        finetune_steps=2,
+        progress=False,
+    )
     assert len(run.prune_losses) == 3 and len(run.finetune_losses) == 2
     assert run.result.depth() == {"decoder": 2} and len(run.model.decoder.layers) == 2
     assert not hasattr(m, "prune_gates") and len(m.decoder.layers) == 4
     with pytest.raises(ValueError, match="batches: ran out after 1 of 3"):
-        pp.prune_and_finetune(tiny_dpt(4), loss_fn, [next(batches)], pp.PruneConfig(scheme="2:4"),
-                              prune_steps=3, progress=False)
+        pp.prune_and_finetune(
+            tiny_dpt(4),
+            loss_fn,
+            [next(batches)],
+            pp.PruneConfig(scheme="2:4"),
+            prune_steps=3,
+            progress=False,
+        )

@@ -44,8 +44,10 @@ NUM_TRAIN_TIMESTEPS = 100  # Diffusion Policy's DDPM teachers use 100 steps.
 
 def _layers_of(module: Any, layer_type: type) -> nn.ModuleList | None:
     layers = getattr(module, "layers", None)
-    if isinstance(layers, nn.ModuleList) and len(layers) and all(
-        isinstance(b, layer_type) for b in layers
+    if (
+        isinstance(layers, nn.ModuleList)
+        and len(layers)
+        and all(isinstance(b, layer_type) for b in layers)
     ):
         return layers
     return None

@@ -1,1 +1,58 @@
-"""Whole-sampler export to ONNX Runtime and Core ML."""
+"""Whole-sampler export to ONNX Runtime and Core ML, with parity checks.
+
+``export(sampler, path, format="onnx" | "coreml")`` wraps a K-step sampler as one module with
+tensor-only inputs (conditioning tensors, initial noise, step noise when the sampler re-noises),
+writes it atomically and checks it against torch. onnx / onnxruntime / coremltools are imported
+only by the functions that use them.
+
+Example:
+    >>> import policyprune as pp
+    >>> callable(pp.export)  # the function, or this package (callable the same way)
+    True
+    >>> # result = pp.export(sampler, "policy.onnx"); result.parity.max_abs_err
+"""
+
+from __future__ import annotations
+
+import sys
+import types
+from typing import Any
+
+from .api import FORMATS, ExportResult, export
+from .coreml import CoreMLSpec, coreml_spec, coreml_unavailable_reason, export_coreml
+from .onnx import ExportError, OnnxSpec, TensorInfo, export_onnx, onnx_spec, ort_session
+from .parity import Parity, ParityError, check_parity
+from .wrap import DenoiserGraph, PrepareGraph, SamplerGraph, TensorCall
+
+__all__ = [
+    "FORMATS",
+    "CoreMLSpec",
+    "DenoiserGraph",
+    "ExportError",
+    "ExportResult",
+    "OnnxSpec",
+    "Parity",
+    "ParityError",
+    "PrepareGraph",
+    "SamplerGraph",
+    "TensorCall",
+    "TensorInfo",
+    "check_parity",
+    "coreml_spec",
+    "coreml_unavailable_reason",
+    "export",
+    "export_coreml",
+    "export_onnx",
+    "onnx_spec",
+    "ort_session",
+]
+
+
+class _CallableModule(types.ModuleType):
+    # ``policyprune.export`` is both this package and the top-level function: once the package
+    # is imported, ``policyprune.export`` names the module, so calling it must still export.
+    def __call__(self, *args: Any, **kwargs: Any) -> ExportResult:
+        return export(*args, **kwargs)
+
+
+sys.modules[__name__].__class__ = _CallableModule
