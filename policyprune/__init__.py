@@ -34,7 +34,7 @@ __version__ = "0.1.0"
 _LAZY = {
     "ConsistencyDistiller": "policyprune.distill",
     "DistillConfig": "policyprune.distill",
-    "export": "policyprune.export",
+    "export": "policyprune.deploy",
     "analyze": "policyprune.bench",
     "prune_and_finetune": "policyprune.finetune",
 }

@@ -1,4 +1,4 @@
-"""Whole-sampler export to ONNX Runtime and Core ML, with parity checks.
+"""Deployment: whole-sampler export to ONNX Runtime and Core ML, with parity checks.
 
 ``export(sampler, path, format="onnx" | "coreml")`` wraps a K-step sampler as one module with
 tensor-only inputs (conditioning tensors, initial noise, step noise when the sampler re-noises),
@@ -7,16 +7,12 @@ only by the functions that use them.
 
 Example:
     >>> import policyprune as pp
-    >>> callable(pp.export)  # the function, or this package (callable the same way)
+    >>> pp.export is export  # the top-level name is this package's function
     True
     >>> # result = pp.export(sampler, "policy.onnx"); result.parity.max_abs_err
 """
 
 from __future__ import annotations
-
-import sys
-import types
-from typing import Any
 
 from .api import FORMATS, ExportResult, export
 from .coreml import CoreMLSpec, coreml_spec, coreml_unavailable_reason, export_coreml
@@ -47,12 +43,3 @@ __all__ = [
     "ort_session",
 ]
 
-
-class _CallableModule(types.ModuleType):
-    # ``policyprune.export`` is both this package and the top-level function: once the package
-    # is imported, ``policyprune.export`` names the module, so calling it must still export.
-    def __call__(self, *args: Any, **kwargs: Any) -> ExportResult:
-        return export(*args, **kwargs)
-
-
-sys.modules[__name__].__class__ = _CallableModule

@@ -1,0 +1,405 @@
+"""Latency per backend: one class per runtime, one interface.
+
+``backend.prepare(graph, workdir)`` builds a runner for a :mod:`policyprune.deploy.wrap` graph
+(ONNX Runtime and Core ML export it first; that time is reported apart), and
+``backend.measure(runner, inputs, ...)`` times it: warm-up calls, then up to ``repeats`` timed
+calls (fewer when ``budget_s`` runs out, never fewer than ``min_repeats``), median and p90.
+
+* :class:`TorchBackend` -- eager PyTorch, CPU (CUDA when available);
+* :class:`OnnxRuntimeBackend` -- ONNX Runtime, CPU EP (CUDA EP when installed and a GPU is there);
+* :class:`CoreMLBackend` -- Core ML, macOS only; elsewhere ``unavailable_reason()`` says why.
+
+Example:
+    >>> import torch
+    >>> from policyprune.deploy.wrap import TensorCall
+    >>> g = TensorCall(torch.nn.Linear(8, 8), {"x": torch.zeros(1, 8)})
+    >>> b = TorchBackend(threads=1)
+    >>> stats = b.measure(b.prepare(g), g.example_inputs(1), warmup=1, repeats=3)
+    >>> stats.repeats, stats.threads
+    (3, 1)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import os
+import statistics
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..deploy.tracing import traceable
+from ..deploy.wrap import GraphModule
+
+
+@dataclass(frozen=True)
+class Runner:
+    """One prepared graph: ``call(feeds)`` runs it; ``module`` (torch) is put in eval mode
+    for the timed region and restored after.
+
+    >>> Runner(lambda feeds: feeds["x"] * 2)({"x": 3})
+    6
+    """
+
+    call: Callable[[Any], Any]
+    module: torch.nn.Module | None = None
+
+    def __call__(self, feeds: Any) -> Any:
+        return self.call(feeds)
+
+
+@dataclass(frozen=True)
+class LatencyStats:
+    """Timing of one graph on one backend, in milliseconds.
+
+    >>> summarize([0.002, 0.004], warmup=1, threads=1).to_json()["median_ms"]
+    3.0
+    """
+
+    median_ms: float
+    p90_ms: float
+    mean_ms: float
+    min_ms: float
+    repeats: int
+    warmup: int
+    threads: int | None
+
+    def to_json(self) -> dict[str, Any]:
+        """Plain-data form."""
+        return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in vars(self).items()}
+
+
+def summarize(times_s: list[float], warmup: int, threads: int | None) -> LatencyStats:
+    """Median / p90 / mean / min (ms) of per-call times in seconds.
+
+    >>> summarize([0.001, 0.002, 0.003], 0, 1).median_ms
+    2.0
+    """
+    ms = sorted(t * 1e3 for t in times_s)
+    return LatencyStats(
+        median_ms=float(statistics.median(ms)),
+        p90_ms=float(np.percentile(ms, 90)),
+        mean_ms=float(statistics.fmean(ms)),
+        min_ms=ms[0],
+        repeats=len(ms),
+        warmup=warmup,
+        threads=threads,
+    )
+
+
+def time_calls(
+    call: Callable[[], Any],
+    *,
+    warmup: int = 2,
+    repeats: int = 10,
+    budget_s: float | None = None,
+    min_repeats: int = 3,
+    sync: Callable[[], None] | None = None,
+) -> list[float]:
+    """Seconds per call of ``call()`` after ``warmup`` untimed calls.
+
+    Stops after ``repeats`` calls, or once ``budget_s`` seconds of timed calls are spent and
+    at least ``min_repeats`` ran (slow graphs get fewer repeats, not a longer run).
+
+    >>> len(time_calls(lambda: None, warmup=0, repeats=4))
+    4
+    """
+    if repeats < 1 or warmup < 0:
+        raise ValueError(f"repeats >= 1 and warmup >= 0 expected, got {repeats}, {warmup}")
+    sync = sync or (lambda: None)
+    for _ in range(warmup):
+        call()
+    sync()
+    times: list[float] = []
+    spent = 0.0
+    for _ in range(repeats):
+        start = time.perf_counter()
+        call()
+        sync()
+        times.append(time.perf_counter() - start)
+        spent += times[-1]
+        if budget_s is not None and spent >= budget_s and len(times) >= min_repeats:
+            break
+    return times
+
+
+class Backend:
+    """Base class: ``name``, ``unavailable_reason()``, ``prepare(graph)``, ``measure(runner)``.
+
+    >>> sorted(BACKENDS)
+    ['coreml', 'onnxruntime', 'torch']
+    """
+
+    name: ClassVar[str] = ""
+
+    def __init__(self, threads: int | None = None, device: str | None = None) -> None:
+        if threads is not None and threads < 1:
+            raise ValueError(f"threads: expected an integer >= 1, got {threads}")
+        self.threads = threads
+        self.device = device or self.default_device()
+        self.export_seconds: dict[str, float] = {}
+
+    @staticmethod
+    def default_device() -> str:
+        """The device the backend runs on when none is named."""
+        return "cpu"
+
+    def unavailable_reason(self) -> str | None:
+        """``None`` when the backend can run here, else why not (one line)."""
+        return None
+
+    def describe(self) -> dict[str, Any]:
+        """Name, device, threads and runtime version (for the report's machine section)."""
+        return {"name": self.name, "device": self.device, "threads": self.threads}
+
+    def prepare(self, graph: GraphModule, workdir: str | os.PathLike | None = None) -> Runner:
+        """A runner for ``graph``: ``runner(backend_inputs)`` runs one call."""
+        raise NotImplementedError
+
+    def convert_inputs(self, inputs: Mapping[str, Tensor]) -> Any:
+        """Inputs in the runner's own form (done once, outside the timed region)."""
+        return dict(inputs)
+
+    def sync(self) -> None:
+        """Wait for queued device work (CUDA) so timings include it."""
+
+    def measure(
+        self,
+        runner: Runner,
+        inputs: Mapping[str, Tensor],
+        *,
+        warmup: int = 2,
+        repeats: int = 10,
+        budget_s: float | None = None,
+    ) -> LatencyStats:
+        """Time ``runner`` on ``inputs`` (see :func:`time_calls`)."""
+        feeds = self.convert_inputs(inputs)
+        mode = traceable(runner.module) if runner.module is not None else contextlib.nullcontext()
+        with self.threads_set(), mode:
+            times = time_calls(
+                lambda: runner(feeds),
+                warmup=warmup,
+                repeats=repeats,
+                budget_s=budget_s,
+                sync=self.sync,
+            )
+        return summarize(times, warmup, self.effective_threads())
+
+    def threads_set(self) -> Any:
+        """Context in which the runtime uses ``threads`` (a no-op by default)."""
+        return contextlib.nullcontext()
+
+    def effective_threads(self) -> int | None:
+        """The thread count the timed calls ran with."""
+        return self.threads
+
+
+class TorchBackend(Backend):
+    """Eager PyTorch in eval mode under ``inference_mode``; CPU, or CUDA when available.
+
+    >>> TorchBackend(threads=1).unavailable_reason() is None
+    True
+    """
+
+    name = "torch"
+
+    @staticmethod
+    def default_device() -> str:
+        return "cuda" if torch.cuda.is_available() else "cpu"
+
+    def describe(self) -> dict[str, Any]:
+        return {**super().describe(), "version": torch.__version__}
+
+    def prepare(self, graph: GraphModule, workdir: str | os.PathLike | None = None) -> Runner:
+        module: GraphModule = graph
+        if self.device != "cpu":
+            module = copy.deepcopy(graph).to(self.device)  # leave the caller's model in place
+
+        def run(feeds: dict[str, Tensor]) -> Any:
+            with torch.inference_mode():
+                return module(*feeds.values())
+
+        return Runner(run, module)
+
+    def convert_inputs(self, inputs: Mapping[str, Tensor]) -> Any:
+        return {k: v.to(self.device) for k, v in inputs.items()}
+
+    def sync(self) -> None:
+        if self.device.startswith("cuda"):
+            torch.cuda.synchronize()
+
+    def threads_set(self) -> Any:
+        @contextlib.contextmanager
+        def ctx():
+            before = torch.get_num_threads()
+            if self.threads is not None:
+                torch.set_num_threads(self.threads)
+            try:
+                yield
+            finally:
+                torch.set_num_threads(before)
+
+        return ctx()
+
+    def effective_threads(self) -> int | None:
+        return self.threads if self.threads is not None else torch.get_num_threads()
+
+
+class OnnxRuntimeBackend(Backend):
+    """ONNX Runtime on the exported graph: CPU EP, or CUDA EP when installed with a GPU.
+
+    >>> OnnxRuntimeBackend(threads=1).device
+    'cpu'
+    """
+
+    name = "onnxruntime"
+
+    @staticmethod
+    def default_device() -> str:
+        try:
+            import onnxruntime as ort
+        except ImportError:
+            return "cpu"
+        has_ep = "CUDAExecutionProvider" in ort.get_available_providers()
+        return "cuda" if has_ep and torch.cuda.is_available() else "cpu"
+
+    def unavailable_reason(self) -> str | None:
+        try:
+            import onnx  # noqa: F401
+            import onnxruntime  # noqa: F401
+        except ImportError as err:
+            return f"onnxruntime backend needs onnx and onnxruntime ({err})"
+        return None
+
+    def describe(self) -> dict[str, Any]:
+        import onnxruntime as ort
+
+        return {**super().describe(), "version": ort.__version__}
+
+    def prepare(self, graph: GraphModule, workdir: str | os.PathLike | None = None) -> Runner:
+        from ..deploy.onnx import export_onnx, ort_session
+
+        path = Path(workdir or ".") / f"{type(graph).__name__}_{id(graph):x}.onnx"
+        start = time.perf_counter()
+        export_onnx(graph, path)
+        self.export_seconds[str(path)] = time.perf_counter() - start
+        session = ort_session(path, threads=self.threads, device=self.device)
+        return Runner(lambda feeds: session.run(None, feeds))
+
+    def convert_inputs(self, inputs: Mapping[str, Tensor]) -> Any:
+        from ..deploy.onnx import to_numpy_feeds
+
+        return to_numpy_feeds(inputs)
+
+
+class CoreMLBackend(Backend):
+    """Core ML (FP16 mlprogram by default) through coremltools; runs on macOS only.
+
+    >>> import platform
+    >>> (CoreMLBackend().unavailable_reason() is None) == (platform.system() == "Darwin")
+    True
+    """
+
+    name = "coreml"
+
+    def __init__(
+        self,
+        threads: int | None = None,
+        device: str | None = None,
+        precision: str = "fp16",
+        compute_units: str = "ALL",
+    ) -> None:
+        super().__init__(threads, device or "ane/gpu/cpu (compute_units=ALL)")
+        self.precision = precision
+        self.compute_units = compute_units
+
+    def unavailable_reason(self) -> str | None:
+        from ..deploy.coreml import coreml_unavailable_reason, import_coremltools
+
+        reason = coreml_unavailable_reason()  # checks the OS first: no import off macOS
+        if reason is not None:
+            return reason
+        try:
+            import_coremltools()
+        except ImportError as err:
+            return f"coreml backend needs coremltools ({err})"
+        return None
+
+    def describe(self) -> dict[str, Any]:
+        return {**super().describe(), "precision": self.precision, "threads": None}
+
+    def prepare(self, graph: GraphModule, workdir: str | os.PathLike | None = None) -> Runner:
+        from ..deploy.coreml import export_coreml, load_coreml
+
+        reason = self.unavailable_reason()
+        if reason is not None:
+            raise RuntimeError(reason)
+        path = Path(workdir or ".") / f"{type(graph).__name__}_{id(graph):x}.mlpackage"
+        start = time.perf_counter()
+        export_coreml(graph, path, precision=self.precision)
+        self.export_seconds[str(path)] = time.perf_counter() - start
+        model = load_coreml(path, self.compute_units)
+        return Runner(lambda feeds: model.predict(feeds))
+
+    def convert_inputs(self, inputs: Mapping[str, Tensor]) -> Any:
+        return {
+            k: v.numpy().astype(np.float32 if v.is_floating_point() else np.int32)
+            for k, v in inputs.items()
+        }
+
+    def effective_threads(self) -> int | None:
+        return None  # Core ML schedules its own compute units
+
+
+BACKENDS: dict[str, type[Backend]] = {
+    b.name: b for b in (TorchBackend, OnnxRuntimeBackend, CoreMLBackend)
+}
+
+
+def parse_backends(spec: str | list[str]) -> list[str]:
+    """``"torch,onnxruntime"`` -> names, checked against :data:`BACKENDS` (aliases: ort).
+
+    >>> parse_backends("torch, ort")
+    ['torch', 'onnxruntime']
+    """
+    items = spec.split(",") if isinstance(spec, str) else list(spec)
+    aliases = {"ort": "onnxruntime", "onnx": "onnxruntime", "pytorch": "torch"}
+    names = [aliases.get(s.strip().lower(), s.strip().lower()) for s in items if s.strip()]
+    unknown = [n for n in names if n not in BACKENDS]
+    if unknown or not names:
+        raise ValueError(
+            f"backend: expected a comma-separated list of {sorted(BACKENDS)}, got {spec!r}"
+            + (f" (unknown: {', '.join(unknown)})" if unknown else "")
+        )
+    return list(dict.fromkeys(names))
+
+
+def get_backend(name: str, threads: int | None = None) -> Backend:
+    """A backend instance by name.
+
+    >>> get_backend("torch", threads=1).name
+    'torch'
+    """
+    return BACKENDS[parse_backends(name)[0]](threads=threads)
+
+
+__all__ = [
+    "BACKENDS",
+    "Backend",
+    "CoreMLBackend",
+    "LatencyStats",
+    "OnnxRuntimeBackend",
+    "Runner",
+    "TorchBackend",
+    "get_backend",
+    "parse_backends",
+    "summarize",
+    "time_calls",
+]

@@ -1,0 +1,284 @@
+"""What to analyze: a policy's components, its adapter, its sampler and NFE.
+
+A :class:`PolicySpec` holds the policy (the denoiser network), its adapter, the sampler that
+runs it, and optional encoder :class:`Component` s that run once per action chunk before the
+sampler (observation encoder, goal encoder). The denoiser component (one network call on
+prepared conditioning) and, when the adapter hoists work out of the loop, the
+``prepare_condition`` component are derived from the adapter, so any registered family works.
+
+What-if compression: :meth:`PolicySpec.pruned` removes blocks by an N:M scheme (SVD-score
+selection by default) on a copy, :meth:`PolicySpec.with_sampler` swaps the sampler (e.g. a
+4-step consistency sampler); weights stay as they are, so only cost is meaningful.
+
+Example:
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=2,
+    ...     n_head=2, n_emb=16, causal_attn=True)
+    >>> spec = PolicySpec.from_policy(m, name="tiny")
+    >>> spec.sampler_kind, spec.nfe, [c.name for c in spec.components()]
+    ('DDPMSampler', 100, ['denoiser'])
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import torch
+from torch import nn
+
+from ..adapter import Adapter, Conditioning, get_adapter
+from ..deploy.wrap import DenoiserGraph, GraphModule, PrepareGraph, SamplerGraph, TensorCall
+
+#: Sampler kinds (CLI names) and their classes in :mod:`policyprune.sampling`.
+SAMPLER_CLASSES: dict[str, str] = {
+    "ddpm": "DDPMSampler",
+    "ddim": "DDIMSampler",
+    "edm": "EDMSampler",
+    "consistency": "ConsistencySampler",
+}
+SAMPLERS: tuple[str, ...] = tuple(SAMPLER_CLASSES)
+#: The teacher sampler and NFE used when none is named, by the adapter's time kind:
+#: DDPM-style discrete teachers run 100 steps (DP-T), EDM teachers 10 (MDT-V, MoDE).
+TEACHERS: dict[str, tuple[str, int]] = {"discrete": ("ddpm", 100), "sigma": ("edm", 10)}
+
+
+def default_schedule(adapter: Adapter, num_steps: int | None = None) -> Any:
+    """The schedule a sampler gets when none is given: 100-step cosine DDPM (DP-T's) for
+    discrete adapters, a 10-point exponential EDM grid for sigma adapters.
+
+    >>> from policyprune.adapters.dpt import DPTAdapter
+    >>> default_schedule(DPTAdapter()).num_steps
+    100
+    """
+    from ..schedules import DiscreteSchedule, EDMSchedule
+
+    if adapter.time_kind == "sigma":
+        return EDMSchedule.exponential(num_steps or TEACHERS["sigma"][1])
+    return DiscreteSchedule.make(num_steps or TEACHERS["discrete"][1], clip_sample=1.0)
+
+
+def build_sampler(
+    policy: nn.Module,
+    adapter: Adapter,
+    kind: str | None = None,
+    nfe: int | None = None,
+    schedule: Any = None,
+) -> nn.Module:
+    """A sampler of ``kind`` (``ddpm``, ``ddim``, ``edm``, ``consistency``) with ``nfe`` steps.
+
+    Defaults come from :data:`TEACHERS` by the adapter's time kind. For ``consistency`` the
+    distillation skip is the schedule's default when ``nfe`` fits its grid, else 1.
+
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion, DPTAdapter
+    >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=1,
+    ...     n_head=2, n_emb=16, causal_attn=True)
+    >>> build_sampler(m, DPTAdapter(), "consistency", 4).nfe
+    4
+    """
+    from .. import sampling
+    from ..solvers import default_skip
+
+    teacher_kind, teacher_nfe = TEACHERS[adapter.time_kind]
+    kind = (kind or teacher_kind).lower()
+    if kind not in SAMPLERS:
+        raise ValueError(f"sampler: expected one of {list(SAMPLERS)}, got {kind!r}")
+    if nfe is not None and (isinstance(nfe, bool) or not isinstance(nfe, int) or nfe < 1):
+        raise ValueError(f"nfe: expected an integer >= 1, got {nfe!r}")
+    nfe = nfe or (teacher_nfe if kind != "consistency" else 4)
+    if schedule is None:
+        # A teacher at NFE above the default grid gets a grid with that many steps.
+        grow = kind in ("ddpm", "ddim", "edm") and nfe > teacher_nfe
+        schedule = default_schedule(adapter, nfe if grow else None)
+    if kind == "consistency":
+        skip = default_skip(schedule)
+        if nfe > schedule.num_steps // skip:
+            skip = 1
+        return sampling.ConsistencySampler(policy, adapter, schedule, nfe, skip=skip)
+    return getattr(sampling, SAMPLER_CLASSES[kind])(policy, adapter, schedule, nfe)
+
+
+@dataclass
+class Component:
+    """One part of the policy that runs ``calls`` times per action chunk.
+
+    ``graph`` is a tensor-only module (:mod:`policyprune.deploy.wrap`) with example inputs;
+    ``params_root`` is where its parameters are looked up (default: the graph itself);
+    ``active_params`` is the MoE hook's count when known.
+
+    >>> Component.from_module("goal encoder", nn.Linear(4, 8), {"goal": torch.zeros(1, 4)}).calls
+    1
+    """
+
+    name: str
+    graph: GraphModule
+    calls: int = 1
+    role: str = "encoder"
+    params_root: nn.Module | None = None
+    active_params: int | None = None
+
+    @classmethod
+    def from_module(
+        cls,
+        name: str,
+        module: nn.Module,
+        inputs: dict[str, torch.Tensor],
+        calls: int = 1,
+        output_names: Sequence[str] = ("output",),
+    ) -> Component:
+        """A component for any module called as ``module(*inputs.values())``.
+
+        >>> c = Component.from_module("goal encoder", nn.Linear(4, 8), {"goal": torch.zeros(1, 4)})
+        >>> c.graph.input_names
+        ('goal',)
+        """
+        return cls(name, TensorCall(module, inputs, output_names), calls, "encoder", module)
+
+
+@dataclass
+class PolicySpec:
+    """A policy to analyze: name, network, adapter, sampler, encoders, batch, notes.
+
+    Build one with :meth:`from_policy`; presets (``adapter.presets()``) return one.
+
+    >>> # spec = PolicySpec.from_policy(policy); spec.pruned("2:8").with_sampler("consistency", 4)
+    """
+
+    name: str
+    policy: nn.Module
+    adapter: Adapter
+    sampler: nn.Module
+    encoders: list[Component] = field(default_factory=list)
+    batch: int = 1
+    notes: list[str] = field(default_factory=list)
+    cond: Conditioning | None = None
+
+    @classmethod
+    def from_policy(
+        cls,
+        policy: nn.Module,
+        adapter: Adapter | str | None = None,
+        *,
+        name: str | None = None,
+        batch: int = 1,
+        sampler: str | None = None,
+        nfe: int | None = None,
+        encoders: Sequence[Component] = (),
+        notes: Sequence[str] = (),
+    ) -> PolicySpec:
+        """Spec of a bare policy: its adapter (looked up when not given) and a default sampler.
+
+        >>> # PolicySpec.from_policy(my_policy, "dpt", sampler="consistency", nfe=4)
+        """
+        if not isinstance(policy, nn.Module):
+            raise TypeError(f"policy: expected an nn.Module, got {type(policy).__name__}")
+        if batch < 1:
+            raise ValueError(f"batch: expected an integer >= 1, got {batch}")
+        ad = adapter if isinstance(adapter, Adapter) else get_adapter(adapter or policy)
+        policy.eval()
+        smp = build_sampler(policy, ad, sampler, nfe)
+        return cls(
+            name or type(policy).__name__, policy, ad, smp, list(encoders), batch, list(notes)
+        )
+
+    # ---- derived ---------------------------------------------------------------------------
+    @property
+    def nfe(self) -> int:
+        """Network evaluations per action chunk (Heun counts two per step but the last)."""
+        return int(getattr(self.sampler, "network_calls", self.sampler.nfe))
+
+    @property
+    def sampler_kind(self) -> str:
+        """The sampler's class name."""
+        return type(self.sampler).__name__
+
+    def condition(self) -> Conditioning:
+        """Example conditioning at ``batch`` (the given one, else the adapter's)."""
+        if self.cond is not None:
+            return self.cond
+        return self.adapter.example_inputs(self.policy, batch=self.batch).cond
+
+    def hoists_condition(self) -> bool:
+        """True when the adapter overrides ``prepare_condition`` (work done once per chunk)."""
+        return type(self.adapter).prepare_condition is not Adapter.prepare_condition
+
+    def prepare(self) -> Component | None:
+        """The once-per-chunk ``prepare_condition`` component, when the adapter has one."""
+        if not self.hoists_condition():
+            return None
+        graph = PrepareGraph(self.policy, self.adapter, self.condition())
+        return Component("condition encoder (prepare_condition)", graph, 1, "prepare", self.policy)
+
+    def denoiser(self) -> Component:
+        """One denoiser call on prepared conditioning, ``calls`` = NFE."""
+        ex = self.adapter.example_inputs(self.policy, batch=self.batch)
+        cond = self.condition()
+        with torch.no_grad():
+            prepared = self.adapter.prepare_condition(self.policy, cond)
+        graph = DenoiserGraph(self.policy, self.adapter, prepared, ex.sample, ex.t)
+        hook = getattr(self.adapter, "active_parameters", None)
+        active = hook(self.policy) if callable(hook) else None
+        return Component("denoiser", graph, self.nfe, "denoiser", self.policy, active)
+
+    def components(self) -> list[Component]:
+        """Encoders, then the prepare component (if any), then the denoiser."""
+        prep = self.prepare()
+        return [*self.encoders, *([prep] if prep else []), self.denoiser()]
+
+    def sampler_graph(self) -> SamplerGraph:
+        """The whole sampler as one graph (what :func:`policyprune.deploy.export` writes)."""
+        return SamplerGraph(self.sampler, self.condition())
+
+    # ---- what-if ---------------------------------------------------------------------------
+    def with_sampler(
+        self, kind: str | None = None, nfe: int | None = None, name: str | None = None
+    ) -> PolicySpec:
+        """The same policy under another sampler / NFE.
+
+        >>> # spec.with_sampler("consistency", 4).nfe == 4
+        """
+        smp = build_sampler(self.policy, self.adapter, kind, nfe)
+        label = name or f"{self.name} [{type(smp).__name__} x{smp.nfe}]"
+        return replace(self, name=label, sampler=smp, notes=list(self.notes))
+
+    def pruned(self, scheme: Any, method: str = "svd", name: str | None = None) -> PolicySpec:
+        """A copy with blocks physically removed by ``scheme`` (N:M), each run keeping its N
+        best blocks by ``method`` scores (``"first"``: the first N). Sampler kind kept.
+
+        >>> # spec.pruned("2:8").policy has 2 decoder layers
+        """
+        from ..prune import apply_prune, selection_result
+
+        policy = copy.deepcopy(self.policy)
+        result = selection_result(policy, scheme, method=method, adapter=self.adapter)
+        apply_prune(policy, result, self.adapter)
+        policy.eval()
+        smp = build_sampler(policy, self.adapter, _sampler_kind(self.sampler), self.sampler.nfe)
+        kept = ", ".join(f"{g}: {k}" for g, k in result.kept.items())
+        note = f"what-if depth {scheme}: kept blocks {kept} ({result.selection} selection)"
+        return replace(
+            self,
+            name=name or f"{self.name} [{scheme}]",
+            policy=policy,
+            sampler=smp,
+            notes=[*self.notes, note],
+        )
+
+
+def _sampler_kind(sampler: nn.Module) -> str:
+    # The CLI name of a sampler's class; "" (the teacher default) for other samplers.
+    names = {cls: kind for kind, cls in SAMPLER_CLASSES.items()}
+    return names.get(type(sampler).__name__, "")
+
+
+__all__ = [
+    "SAMPLERS",
+    "SAMPLER_CLASSES",
+    "TEACHERS",
+    "Component",
+    "PolicySpec",
+    "build_sampler",
+    "default_schedule",
+]

@@ -1,0 +1,445 @@
+"""The ``policyprune`` command line: ``analyze`` (and ``export``); room for ``prune``/``distill``.
+
+Each subcommand is one ``add_<name>(subparsers)`` function that registers its options and a
+``run`` function; :func:`main` parses, dispatches and turns bad input into one-line errors
+(exit code 2) without a traceback.
+
+Models are presets -- discovered by asking every registered adapter for ``presets()``, so no
+family is named here -- or ``--model package.module:factory`` (the factory returns an
+``nn.Module``, ``(nn.Module, adapter_name)`` or a :class:`~policyprune.bench.PolicySpec`).
+
+Example:
+    >>> # policyprune analyze                       # dp-t, torch + onnxruntime + coreml
+    >>> # policyprune analyze dp-t --scheme 2:8 --nfe 4 --compare --json out.json
+    >>> main(["analyze", "--backend", "tpu"])
+    2
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Callable, Sequence
+from typing import Any
+
+DEFAULT_MODEL = "dp-t"
+EXIT_USAGE = 2
+EXIT_FAILURE = 1
+
+
+class CLIError(Exception):
+    """Bad input: printed as one line, exit code 2.
+
+    >>> main(["analyze", "--nfe", "0"])
+    2
+    """
+
+
+class _Parser(argparse.ArgumentParser):
+    # argparse prints usage plus the message and exits; raise instead, so main() prints one
+    # line and returns 2 (and tests can call main() in-process).
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise CLIError(message)
+
+
+def _int_at_least(minimum: int) -> Callable[[str], int]:
+    """An argparse ``type`` accepting integers >= ``minimum``."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or value < minimum:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text}")
+        return value
+
+    return parse
+
+
+_positive_int = _int_at_least(1)
+_nonneg_int = _int_at_least(0)
+
+
+def _one_line(err: BaseException) -> str:
+    lines = [ln.strip() for ln in str(err).strip().splitlines() if ln.strip()]
+    return lines[0] if lines else type(err).__name__
+
+
+# ---- models ---------------------------------------------------------------------------------
+def discover_presets(
+    errors: list[str] | None = None,
+) -> dict[str, tuple[str, Callable[..., Any]]]:
+    """Preset name -> (adapter name, factory), asking each registered adapter's ``presets()``
+    (an adapter without the method has none; one whose presets fail to load is skipped and
+    its error appended to ``errors``).
+
+    >>> "dp-t" in discover_presets()
+    True
+    """
+    from .adapter import available_adapters, get_adapter
+
+    found: dict[str, tuple[str, Callable[..., Any]]] = {}
+    for name in available_adapters():
+        method = getattr(get_adapter(name), "presets", None)
+        presets: dict[str, Callable[..., Any]] = {}
+        if callable(method):
+            try:
+                presets = method() or {}
+            except Exception as err:  # noqa: BLE001 - a broken family must not break the rest
+                if errors is not None:
+                    errors.append(f"adapter {name!r} presets failed: {_one_line(err)}")
+        for key, factory in presets.items():
+            found.setdefault(key, (name, factory))
+    return found
+
+
+def load_factory(target: str) -> Any:
+    """Call ``package.module:factory`` and return what it returns.
+
+    >>> load_factory("nope")
+    Traceback (most recent call last):
+    ...
+    policyprune.cli.CLIError: --model: expected 'package.module:factory', got 'nope'
+    """
+    mod_name, sep, attr = target.partition(":")
+    if not sep or not mod_name or not attr:
+        raise CLIError(f"--model: expected 'package.module:factory', got {target!r}")
+    try:
+        module = importlib.import_module(mod_name)
+    except Exception as err:  # noqa: BLE001 - any import failure is bad input here
+        raise CLIError(f"--model {target}: cannot import {mod_name!r} ({_one_line(err)})") from None
+    factory = module
+    for part in attr.split("."):
+        factory = getattr(factory, part, None)
+        if factory is None:
+            raise CLIError(f"--model {target}: module {mod_name!r} has no attribute {attr!r}")
+    if not callable(factory):
+        raise CLIError(f"--model {target}: {attr!r} is not callable")
+    try:
+        return factory()
+    except Exception as err:  # noqa: BLE001 - the user's factory failing is bad input
+        raise CLIError(
+            f"--model {target}: the factory raised {type(err).__name__}: {_one_line(err)}"
+        ) from None
+
+
+def resolve_spec(model: str | None, factory: str | None, batch: int) -> Any:
+    """A :class:`PolicySpec` from a preset name or a ``--model`` factory.
+
+    >>> resolve_spec("dp-t-lowdim", None, batch=1).nfe
+    100
+    """
+    from torch import nn
+
+    from .bench.spec import PolicySpec
+
+    if model and factory:
+        raise CLIError("give either a preset MODEL or --model package.module:factory, not both")
+    if factory:
+        made = load_factory(factory)
+        adapter = None
+        if isinstance(made, tuple) and len(made) == 2 and isinstance(made[1], str):
+            made, adapter = made
+        if isinstance(made, PolicySpec):
+            made.batch = batch
+            return made
+        if not isinstance(made, nn.Module):
+            raise CLIError(
+                f"--model {factory}: the factory returned {type(made).__name__}; expected an "
+                "nn.Module, (nn.Module, adapter name) or a PolicySpec"
+            )
+        return PolicySpec.from_policy(made, adapter, name=factory, batch=batch)
+    name = model or DEFAULT_MODEL
+    errors: list[str] = []
+    presets = discover_presets(errors)
+    if name not in presets:
+        known = ", ".join(sorted(presets)) or "none registered"
+        extra = f" ({'; '.join(errors)})" if errors else ""
+        raise CLIError(
+            f"unknown model {name!r}: presets are {known}; or pass --model "
+            f"package.module:factory{extra}"
+        )
+    return presets[name][1](batch=batch)
+
+
+def _what_if(
+    spec: Any, scheme: str | None, score: str, sampler: str | None, nfe: int | None
+) -> Any:
+    if scheme:
+        spec = spec.pruned(scheme, method=score)
+    if sampler or nfe:
+        spec = spec.with_sampler(sampler or "consistency", nfe)
+    return spec
+
+
+def _model_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "model",
+        nargs="?",
+        metavar="MODEL",
+        help=f"a preset name (default {DEFAULT_MODEL}; see --list-models)",
+    )
+    p.add_argument(
+        "--model",
+        dest="factory",
+        metavar="PKG.MODULE:FACTORY",
+        help="a factory returning an nn.Module, (module, adapter name) or PolicySpec",
+    )
+    p.add_argument("--scheme", help="what-if depth: keep N of each M blocks, e.g. 2:8")
+    p.add_argument(
+        "--score",
+        default="svd",
+        help="block selection for --scheme: svd (default), magnitude, random, first",
+    )
+    p.add_argument(
+        "--sampler",
+        choices=("ddpm", "ddim", "edm", "consistency"),
+        help="sampler (default: the preset's teacher; consistency when --nfe is given)",
+    )
+    p.add_argument("--nfe", type=_positive_int, help="network evaluations per action chunk")
+    p.add_argument("--batch", type=_positive_int, default=1, help="batch size (default 1)")
+
+
+def _check_out(path: str | None, flag: str, suffix: str | None = None) -> None:
+    if path is None:
+        return
+    from .deploy.atomic import check_output_path
+
+    try:
+        out = check_output_path(path, flag)
+    except (FileNotFoundError, ValueError) as err:
+        raise CLIError(str(err)) from None
+    if suffix and out.suffix.lower() != suffix:
+        raise CLIError(f"{flag} {path}: expected a {suffix} file")
+
+
+# ---- analyze --------------------------------------------------------------------------------
+def add_analyze(sub: Any) -> None:
+    """Register ``policyprune analyze``.
+
+    >>> "analyze" in build_parser().format_help()
+    True
+    """
+    p = sub.add_parser(
+        "analyze",
+        help="params, GFLOPs and per-backend latency (the paper's Table 1 layout)",
+        description="Params, GFLOPs (2 x MACs) and latency per component and backend.",
+    )
+    _model_args(p)
+    p.add_argument(
+        "--backend",
+        default="torch,onnxruntime,coreml",
+        help="comma-separated: torch, onnxruntime, coreml (default: all three)",
+    )
+    p.add_argument(
+        "--compare",
+        action="store_true",
+        help="original vs --scheme/--nfe compressed, measured in the same run",
+    )
+    p.add_argument(
+        "--threads",
+        type=_positive_int,
+        default=1,
+        help="intra-op threads for torch and onnxruntime (default 1)",
+    )
+    p.add_argument("--warmup", type=_nonneg_int, default=2, help="untimed calls (default 2)")
+    p.add_argument(
+        "--repeats", type=_positive_int, default=10, help="max timed calls per graph (default 10)"
+    )
+    p.add_argument(
+        "--budget",
+        type=float,
+        default=3.0,
+        help="seconds after which a graph's timing stops early (min 3 calls)",
+    )
+    p.add_argument(
+        "--max-graph-nfe",
+        type=_nonneg_int,
+        default=8,
+        help="largest NFE whose whole sampler is exported for onnxruntime/coreml",
+    )
+    p.add_argument("--json", metavar="PATH", help="write the result (analysis.schema.json)")
+    p.add_argument("--plot", metavar="PATH.png", help="stacked latency bars per backend")
+    p.add_argument("--list-models", action="store_true", help="list the presets and exit")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.set_defaults(func=run_analyze)
+
+
+def run_analyze(args: argparse.Namespace) -> int:
+    """``policyprune analyze``: measure, print the tables, write JSON / plot.
+
+    >>> # main(["analyze", "dp-t", "--backend", "torch"])
+    """
+    from rich.console import Console
+
+    from .bench.analysis import analyze, compare
+    from .bench.latency import parse_backends
+    from .bench.report import tables, write_json, write_plot
+
+    if args.list_models:
+        for name, (adapter, _) in sorted(discover_presets().items()):
+            print(f"{name}\t(adapter {adapter})")
+        return 0
+    try:
+        backends = parse_backends(args.backend)
+    except ValueError as err:
+        raise CLIError(str(err)) from None
+    if args.budget <= 0:
+        raise CLIError(f"--budget: expected seconds > 0, got {args.budget}")
+    _check_out(args.json, "--json path")
+    _check_out(args.plot, "--plot path", ".png")
+    if args.plot:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            raise CLIError("--plot needs matplotlib: pip install 'policyprune[plot]'") from None
+    if args.compare and not (args.scheme or args.nfe or args.sampler):
+        raise CLIError("--compare needs a compressed variant: give --scheme and/or --nfe")
+    err = Console(stderr=True)
+    progress = (lambda msg: None) if args.quiet else (lambda msg: err.print(f"[dim]{msg}[/dim]"))
+    spec = resolve_spec(args.model, args.factory, args.batch)
+    kwargs = {
+        "backends": backends,
+        "warmup": args.warmup,
+        "repeats": args.repeats,
+        "budget_s": args.budget,
+        "threads": args.threads,
+        "max_graph_nfe": args.max_graph_nfe,
+        "progress": progress,
+    }
+    if args.compare:
+        result: Any = compare(
+            spec, _what_if(spec, args.scheme, args.score, args.sampler, args.nfe), **kwargs
+        )
+    else:
+        result = analyze(_what_if(spec, args.scheme, args.score, args.sampler, args.nfe), **kwargs)
+    Console().print(*tables(result))
+    if args.json:
+        print(f"wrote {write_json(result, args.json)}")
+    if args.plot:
+        print(f"wrote {write_plot(result, args.plot)}")
+    return 0
+
+
+# ---- export ---------------------------------------------------------------------------------
+def add_export(sub: Any) -> None:
+    """Register ``policyprune export``.
+
+    >>> "export" in build_parser().format_help()
+    True
+    """
+    p = sub.add_parser(
+        "export",
+        help="the whole sampler as one ONNX / Core ML graph",
+        description="Export the whole K-step sampler, parity-checked vs torch.",
+    )
+    _model_args(p)
+    p.add_argument("--format", choices=("onnx", "coreml"), default="onnx")
+    p.add_argument("--out", required=True, metavar="PATH", help=".onnx file or .mlpackage")
+    p.add_argument(
+        "--precision",
+        choices=("fp16", "fp32"),
+        help="Core ML precision (default fp16); ONNX is fp32",
+    )
+    p.add_argument("--draws", type=_positive_int, default=4, help="parity draws (default 4)")
+    p.set_defaults(func=run_export)
+
+
+def run_export(args: argparse.Namespace) -> int:
+    """``policyprune export``: write the graph, print its spec and parity.
+
+    >>> # main(["export", "dp-t", "--nfe", "4", "--out", "dp.onnx"])
+    """
+    from .deploy.api import SUFFIX, export
+
+    _check_out(args.out, "--out path", SUFFIX[args.format])
+    spec = _what_if(
+        resolve_spec(args.model, args.factory, args.batch),
+        args.scheme,
+        args.score,
+        args.sampler,
+        args.nfe,
+    )
+    result = export(
+        spec.sampler,
+        args.out,
+        args.format,
+        cond=spec.condition(),
+        precision=args.precision,
+        batch=args.batch,
+        parity_draws=args.draws,
+    )
+    info = result.spec.to_json()
+    ops = ", ".join(f"{k} {v}" for k, v in list(info["ops"].items())[:8])
+    print(
+        f"wrote {result.path} ({info['size_bytes'] / 1e6:.1f} MB, {info['precision']}, "
+        f"NFE {result.nfe}, {result.seconds:.0f} s)"
+    )
+    for t in info["inputs"] + info["outputs"]:
+        print(f"  {t['name']}: {t['dtype']} {t['shape']}")
+    print(f"  ops: {ops}")
+    if result.parity is not None:
+        print(
+            f"  parity: max abs err {result.parity.max_abs_err:.3g} over "
+            f"{result.parity.draws} draws (batches {list(result.parity.batches)})"
+        )
+    else:
+        print(f"  {result.note}")
+    return 0
+
+
+# ---- entry point ----------------------------------------------------------------------------
+SUBCOMMANDS: tuple[Callable[[Any], None], ...] = (add_analyze, add_export)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``policyprune`` parser with every subcommand registered.
+
+    >>> build_parser().parse_args(["analyze", "--nfe", "4"]).nfe
+    4
+    """
+    parser = _Parser(
+        prog="policyprune",
+        description="Depth pruning, step distillation and latency analysis of "
+        "diffusion policies (LightDP).",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for add in SUBCOMMANDS:
+        add(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI; returns the exit code (0 ok, 2 bad input, 1 export/parity failure).
+
+    >>> main(["analyze", "--backend", "tpu"])
+    2
+    """
+    from .deploy.onnx import ExportError
+    from .deploy.parity import ParityError
+
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+        if args.command is None:
+            parser.print_help()
+            return EXIT_USAGE
+        return int(args.func(args) or 0)
+    except CLIError as err:
+        print(f"policyprune: error: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    except (ValueError, TypeError, FileNotFoundError, ImportError) as err:
+        print(f"policyprune: error: {_one_line(err)}", file=sys.stderr)
+        return EXIT_USAGE
+    except (ExportError, ParityError) as err:
+        print(f"policyprune: error: {_one_line(err)}", file=sys.stderr)
+        return EXIT_FAILURE
+    except KeyboardInterrupt:
+        print("policyprune: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

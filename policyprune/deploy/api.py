@@ -1,0 +1,179 @@
+"""``export(sampler, path, format)``: the whole K-step sampler as one graph, parity-checked.
+
+Example:
+    >>> # from policyprune.sampling import ConsistencySampler
+    >>> # result = export(ConsistencySampler(policy, adapter, schedule, nfe=4), "dp.onnx")
+    >>> # result.parity.max_abs_err < 1e-4, result.spec.inputs[0].name
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from torch import nn
+
+from ..adapter import Conditioning
+from .atomic import atomic_path, check_output_path
+from .coreml import CoreMLSpec, coreml_unavailable_reason, export_coreml, load_coreml
+from .onnx import OnnxSpec, export_onnx, ort_session, run_session
+from .parity import TOLERANCE, Parity, check_parity
+from .wrap import SamplerGraph
+
+Format = Literal["onnx", "coreml"]
+FORMATS: tuple[str, ...] = ("onnx", "coreml")
+SUFFIX = {"onnx": ".onnx", "coreml": ".mlpackage"}
+
+
+@dataclass(frozen=True)
+class ExportResult:
+    """Where the graph went, what it holds and how close it is to torch.
+
+    ``parity`` is ``None`` when the format cannot run here (Core ML off macOS); ``note`` says
+    why.
+
+    >>> # r = export(sampler, "dp.onnx"); r.path, r.spec.size_bytes, r.parity.max_abs_err
+    """
+
+    path: Path
+    format: str
+    spec: OnnxSpec | CoreMLSpec
+    parity: Parity | None
+    nfe: int
+    seconds: float
+    note: str = ""
+
+    def to_json(self) -> dict[str, Any]:
+        """Plain-data form."""
+        return {
+            "path": str(self.path),
+            "format": self.format,
+            "nfe": self.nfe,
+            "seconds": round(self.seconds, 2),
+            "spec": self.spec.to_json(),
+            "parity": None if self.parity is None else self.parity.to_json(),
+            "note": self.note,
+        }
+
+
+def _onnx(
+    graph: SamplerGraph,
+    path: Path,
+    draws: int,
+    tol: float,
+    strict: bool,
+    optimize: bool,
+    opset: int | None,
+) -> tuple[OnnxSpec, Parity, str]:
+    # Parity runs on the temp file, so a graph that fails it never appears under `path`.
+    with atomic_path(path, "ONNX path") as tmp:
+        spec = export_onnx(graph, tmp, optimize=optimize, opset=opset)
+        session = ort_session(tmp, threads=1)
+        parity = check_parity(
+            graph, lambda feeds: run_session(session, feeds), draws=draws, tol=tol
+        )
+        if strict:
+            parity.check(f"ONNX export to {path}")
+    return dataclasses.replace(spec, path=str(path)), parity, "onnxruntime CPU vs torch"
+
+
+def _coreml(
+    graph: SamplerGraph,
+    path: Path,
+    precision: str,
+    batch: int,
+    draws: int,
+    tol: float,
+    strict: bool,
+    target: str,
+) -> tuple[CoreMLSpec, Parity | None, str]:
+    reason = coreml_unavailable_reason()
+    with atomic_path(path, "Core ML path") as tmp:
+        spec = export_coreml(graph, tmp, precision=precision, batch=batch, deployment_target=target)
+        parity = None
+        if reason is None:
+            model = load_coreml(tmp)
+
+            def predict(feeds: dict) -> list:
+                # Core ML takes float32 / int32 arrays and returns a dict keyed by output name.
+                arrays = {
+                    k: v.numpy().astype(np.float32 if v.is_floating_point() else np.int32)
+                    for k, v in feeds.items()
+                }
+                out = model.predict(arrays)
+                return [out[name] for name in graph.output_names]
+
+            parity = check_parity(
+                graph,
+                predict,
+                draws=draws,
+                batches=(batch,),
+                tol=tol,
+            )
+            if strict:
+                parity.check(f"Core ML export to {path}")
+    note = "Core ML vs torch" if reason is None else f"parity not run: {reason}"
+    return dataclasses.replace(spec, path=str(path)), parity, note
+
+
+def export(
+    sampler: nn.Module,
+    path: str | os.PathLike,
+    format: Format = "onnx",
+    *,
+    cond: Conditioning | None = None,
+    precision: str | None = None,
+    batch: int = 1,
+    parity_draws: int = 4,
+    tol: float | None = None,
+    strict: bool = True,
+    optimize: bool = True,
+    opset: int | None = None,
+    deployment_target: str = "iOS16",
+) -> ExportResult:
+    """Export a whole sampler (all its K steps) as one graph with tensor-only inputs.
+
+    Inputs are the conditioning tensors (sorted by key), ``noise`` and, when the sampler
+    re-noises, ``step_noise``; the output is ``action``. The graph has no random ops, so it
+    matches torch exactly for the same inputs; parity is checked on ``parity_draws`` random
+    draws before the file appears (``strict``: raise :class:`ParityError` above ``tol``).
+
+    Args:
+        sampler: a :mod:`policyprune.sampling` sampler (its policy in any mode; traced in eval).
+        path: ``.onnx`` file or ``.mlpackage`` directory; its directory must exist. Written
+            atomically: no half-written file on failure.
+        format: ``"onnx"`` (dynamic batch axis, ONNX Runtime parity on batches 1 and 3) or
+            ``"coreml"`` (mlprogram at fixed ``batch``; parity only on macOS).
+        cond: example conditioning (keys, static values, per-sample shapes); default: the
+            adapter's example inputs.
+        precision: ``"fp32"`` (ONNX; Core ML option) or ``"fp16"`` (Core ML default).
+        tol: max abs error allowed (default 1e-4 for FP32, 5e-2 for FP16).
+
+    >>> # export(sampler, "policy.onnx").parity.max_abs_err
+    """
+    if format not in FORMATS:
+        raise ValueError(f"format: expected one of {list(FORMATS)}, got {format!r}")
+    if batch < 1:
+        raise ValueError(f"batch: expected an integer >= 1, got {batch}")
+    out = check_output_path(path, "export path")
+    precision = precision or ("fp32" if format == "onnx" else "fp16")
+    if format == "onnx" and precision != "fp32":
+        raise ValueError(f"precision: ONNX export is fp32 only, got {precision!r}")
+    tol = TOLERANCE[precision] if tol is None else tol
+    graph = SamplerGraph(sampler, cond)
+    start = time.perf_counter()
+    if format == "onnx":
+        spec, parity, note = _onnx(graph, out, parity_draws, tol, strict, optimize, opset)
+    else:
+        spec, parity, note = _coreml(
+            graph, out, precision, batch, parity_draws, tol, strict, deployment_target
+        )
+    return ExportResult(out, format, spec, parity, graph.nfe, time.perf_counter() - start, note)
+
+
+__all__ = ["FORMATS", "SUFFIX", "ExportResult", "export"]
