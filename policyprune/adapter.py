@@ -39,7 +39,11 @@ TimeKind = Literal["discrete", "sigma"]
 
 @dataclass(frozen=True)
 class Block:
-    """One repeated block: its module path in the policy and its index inside its group."""
+    """One repeated block: its module path in the policy and its index inside its group.
+
+    >>> Block("decoder.layers.3", 3).index
+    3
+    """
 
     path: str
     index: int
@@ -51,6 +55,10 @@ class BlockGroup:
 
     ``name`` is the key schemes and results use (``"decoder"``); ``container`` is the module path
     of the list itself (``"decoder.layers"``).
+
+    >>> g = BlockGroup("decoder", "decoder.layers", (Block("decoder.layers.0", 0),))
+    >>> len(g), g.blocks[0].path
+    (1, 'decoder.layers.0')
     """
 
     name: str
@@ -63,7 +71,12 @@ class BlockGroup:
 
 @dataclass
 class DenoiserInputs:
-    """The arguments of one denoiser call: ``sample`` (B, ...), ``t`` (B,), ``cond`` (a dict)."""
+    """The arguments of one denoiser call: ``sample`` (B, ...), ``t`` (B,), ``cond`` (a dict).
+
+    >>> inp = DenoiserInputs(torch.zeros(2, 8, 2), torch.tensor([0, 99]), {"cond": torch.zeros(2, 2, 4)})
+    >>> inp.sample.shape[0] == inp.t.shape[0]
+    True
+    """
 
     sample: Tensor
     t: Tensor
@@ -120,6 +133,12 @@ class Adapter:
     Required: :attr:`name`, :meth:`match`, :meth:`block_groups`, :meth:`score_matrices`,
     :meth:`denoise`, :meth:`example_inputs`. The rest have generic defaults that fit any block
     list whose blocks take the residual stream as their first positional argument.
+
+    >>> class Mine(Adapter):
+    ...     name = "mine"
+    ...     def match(self, policy): return None if hasattr(policy, "blocks") else "no `blocks`"
+    >>> Mine().match(torch.nn.Linear(2, 2))
+    'no `blocks`'
     """
 
     name: ClassVar[str] = ""
@@ -284,13 +303,24 @@ def _load_entry_points() -> None:
 
 
 def available_adapters() -> list[str]:
-    """Names of every registered adapter, bundled and user-registered, in lookup order."""
+    """Names of every registered adapter, bundled and user-registered, in lookup order.
+
+    >>> {"dpt", "mdtv", "mode"} <= set(available_adapters())
+    True
+    """
     _load_entry_points()
     return list(_REGISTRY)
 
 
 def get_adapter(policy_or_name: nn.Module | str, *, fallback: bool = True) -> Adapter:
     """The adapter for a policy (structural match) or by name.
+
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> get_adapter(TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=2,
+    ...     n_head=2, n_emb=16, causal_attn=True)).name
+    'dpt'
+    >>> get_adapter("mdtv").time_kind
+    'sigma'
 
     Adapters are asked in registration order; when none matches, the generic fallback (which
     finds a container of >= 2 same-class attention blocks) is tried unless ``fallback=False``.

@@ -115,6 +115,9 @@ def prune_and_finetune(
     ``loss_fn(model, batch)`` is the user's own training loss (e.g. DP-T's epsilon MSE);
     ``batches`` is an iterator yielding batches. ``policy`` ends up ungated at full depth, with
     the jointly trained weights (usable as a distillation teacher); the pruned copy is returned.
+
+    >>> # run = prune_and_finetune(policy, my_loss, batches, PruneConfig("2:8"), prune_steps=2000)
+    >>> # run.model, run.result.kept  (full example in the module docstring)
     """
     if prune_steps < 1:
         raise ValueError(f"prune_steps: expected >= 1, got {prune_steps}")

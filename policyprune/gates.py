@@ -99,7 +99,17 @@ def _interp(start: float, end: float, progress: float, kind: str) -> float:
 
 
 class GateSet(nn.Module):
-    """The learnable gates of one policy; attached to it as the submodule ``prune_gates``."""
+    """The learnable gates of one policy; attached to it as the submodule ``prune_gates``.
+
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=4,
+    ...     n_head=2, n_emb=16, causal_attn=True)
+    >>> gates = insert_gates(m, PruneConfig(scheme="2:4"))
+    >>> gates.step(0.5); round(gates.tau, 3)
+    2.05
+    >>> [mask.tolist() for mask in gates.best_masks()]  # SVD-initialised argmax
+    [[1.0, 0.0, 1.0, 0.0]]
+    """
 
     def __init__(
         self,
@@ -283,6 +293,13 @@ def insert_gates(
 
     Scores default to ``score_blocks(policy, adapter, config.score_method)``; unknown block
     paths in a given ``scores`` are an error.
+
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=4,
+    ...     n_head=2, n_emb=16, causal_attn=True)
+    >>> gates = insert_gates(m, PruneConfig(scheme="1:2"))
+    >>> m.prune_gates is gates, len(gates.runs)
+    (True, 2)
     """
     if not isinstance(config, PruneConfig):
         raise TypeError(f"config: expected a PruneConfig, got {type(config).__name__}")
@@ -331,7 +348,17 @@ def get_gates(policy: nn.Module) -> GateSet:
 
 
 def remove_gates(policy: nn.Module) -> GateSet:
-    """Detach the hooks and the submodule: the policy is exactly the original module again."""
+    """Detach the hooks and the submodule: the policy is exactly the original module again.
+
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=4,
+    ...     n_head=2, n_emb=16, causal_attn=True)
+    >>> keys = list(m.state_dict())
+    >>> _ = insert_gates(m, PruneConfig(scheme="1:2"))
+    >>> _ = remove_gates(m)
+    >>> list(m.state_dict()) == keys
+    True
+    """
     gates = get_gates(policy)
     gates.detach_hooks()
     delattr(policy, GATES_ATTR)

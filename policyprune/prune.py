@@ -118,7 +118,16 @@ def gate_result(policy: nn.Module, gates: GateSet | None = None) -> PruneResult:
 def apply_prune(
     policy: nn.Module, result: PruneResult, adapter: Adapter | None = None
 ) -> nn.Module:
-    """Cut ``policy`` (unpruned, same architecture) in place to ``result.kept``; returns it."""
+    """Cut ``policy`` (unpruned, same architecture) in place to ``result.kept``; returns it.
+
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=4,
+    ...     n_head=2, n_emb=16, causal_attn=True)
+    >>> r = PruneResult(adapter="dpt", scheme="2:4", kept={"decoder": [1, 3]},
+    ...                 original_depth={"decoder": 4})
+    >>> len(apply_prune(m, r).decoder.layers)
+    2
+    """
     adapter = adapter or get_adapter(result.adapter)
     groups = {g.name: g for g in adapter.block_groups(policy)}
     for name, keep in result.kept.items():
@@ -143,6 +152,15 @@ def finalize(policy: nn.Module, gates: GateSet | None = None) -> tuple[nn.Module
 
     The gates are removed from ``policy`` (so a second call is an error); ``policy`` keeps its
     full depth and trained weights and can serve as the distillation teacher.
+
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=4,
+    ...     n_head=2, n_emb=16, causal_attn=True)
+    >>> from policyprune import PruneConfig, insert_gates
+    >>> _ = insert_gates(m, PruneConfig(scheme="2:4"))
+    >>> pruned, result = finalize(m)
+    >>> len(pruned.decoder.layers), len(m.decoder.layers)
+    (2, 4)
     """
     gates = gates or get_gates(policy)
     if getattr(policy, "prune_gates", None) is not gates:
@@ -164,6 +182,12 @@ def selection_result(
     """Score-only selection (no learning): each run keeps its N highest-scoring blocks.
 
     With ``method="first"`` this is first-N truncation. Used by ablations and what-if latency.
+
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=4,
+    ...     n_head=2, n_emb=16, causal_attn=True)
+    >>> selection_result(m, "1:2", method="first").kept
+    {'decoder': [0, 2]}
     """
     from .scheme import plan_scheme
     from .scoring import score_blocks
@@ -205,7 +229,10 @@ def _atomic_write(path: Path, write) -> None:
 
 def save_pruned(model: nn.Module, result: PruneResult, directory: str | os.PathLike) -> Path:
     """Write ``model.safetensors`` and ``prune.json`` into ``directory`` (created if missing),
-    each atomically (temp file + rename), so an interrupted save leaves the old files intact."""
+    each atomically (temp file + rename), so an interrupted save leaves the old files intact.
+
+    >>> # save_pruned(pruned, result, "pruned-dpt")  -> pruned-dpt/{model.safetensors,prune.json}
+    """
     from safetensors.torch import save_file
 
     out = Path(directory)
@@ -222,6 +249,8 @@ def load_pruned(unpruned: nn.Module, directory: str | os.PathLike) -> tuple[nn.M
     """Rebuild a pruned model from an unpruned one of the same architecture + a saved directory.
 
     ``unpruned`` is cut in place and loaded strictly from ``model.safetensors``.
+
+    >>> # pruned, result = load_pruned(TransformerForDiffusion(**same_kwargs), "pruned-dpt")
     """
     from safetensors.torch import load_file
 

@@ -42,7 +42,12 @@ _PAPER_RE = re.compile(r"^\s*[dD](\d+)\s*/\s*(\d+)\s*-\s*(\d+)\s*$")
 @dataclass(frozen=True)
 class NMGroup:
     """One run of ``m`` consecutive blocks of block group ``group``, starting at ``start``,
-    keeping ``n`` of them."""
+    keeping ``n`` of them.
+
+    >>> run = NMGroup("decoder", 4, 1, 2)
+    >>> list(run.indices), run.key, run.masks().tolist()
+    ([4, 5], 'decoder[4:6]', [[1.0, 0.0], [0.0, 1.0]])
+    """
 
     group: str
     start: int
@@ -159,7 +164,13 @@ def plan_group(spec: str | Sequence[NM], group: BlockGroup) -> list[NMGroup]:
 def plan_scheme(
     spec: SchemeLike, groups: Sequence[BlockGroup], only: Sequence[str] | None = None
 ) -> list[NMGroup]:
-    """Tile every block group (or those in ``only``, or the keys of a dict ``spec``)."""
+    """Tile every block group (or those in ``only``, or the keys of a dict ``spec``).
+
+    >>> from policyprune.adapter import Block
+    >>> g = BlockGroup("decoder", "d", tuple(Block(f"d.{i}", i) for i in range(8)))
+    >>> [(r.key, r.n) for r in plan_scheme("D4/2-4", [g])]
+    [('decoder[0:4]', 2), ('decoder[4:8]', 2)]
+    """
     by_name = {g.name: g for g in groups}
     if isinstance(spec, Mapping):
         unknown = sorted(set(spec) - set(by_name))

@@ -178,6 +178,13 @@ def score_blocks(
         calibration: DenoiserInputs batches, for ``bi``.
         seed: for ``random``.
         groups: restrict to these block groups.
+
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=4,
+    ...     n_head=2, n_emb=16, causal_attn=True)
+    >>> s = score_blocks(m, method="first")
+    >>> s["decoder.layers.0"] > s["decoder.layers.3"]
+    True
     """
     if method not in METHODS:
         raise ValueError(f"method: expected one of {list(METHODS)}, got {method!r}")

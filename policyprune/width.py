@@ -35,7 +35,14 @@ def prune_mlp_width(
     ratio: float = 0.25,
     round_to: int = 8,
 ) -> dict[str, tuple[int, int]]:
-    """Remove ``ratio`` of every listed MLP's hidden units in place; returns path -> (old, new)."""
+    """Remove ``ratio`` of every listed MLP's hidden units in place; returns path -> (old, new).
+
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=4,
+    ...     n_head=2, n_emb=16, causal_attn=True)
+    >>> prune_mlp_width(m, ratio=0.25)["decoder.layers.0"]
+    (64, 48)
+    """
     import torch_pruning as tp
 
     if not 0.0 <= ratio < 1.0:

@@ -50,3 +50,24 @@ def test_docs_exist_and_have_runnable_examples():
     assert "README.md" in names
     assert sum(len(runnable_blocks(p)) for p in DOCS) >= 1
     assert os.path.isdir(ROOT / "docs")
+
+
+def test_api_reference_is_current_and_every_public_name_has_an_example():
+    import importlib
+    import sys
+
+    sys.path.insert(0, str(ROOT / "docs"))
+    try:
+        import gen_api
+    finally:
+        sys.path.pop(0)
+    assert (ROOT / "docs" / "api.md").read_text() == gen_api.render(), (
+        "docs/api.md is stale: run python docs/gen_api.py"
+    )
+    missing = [
+        f"{module}.{name}"
+        for module, names in gen_api.SECTIONS.items()
+        for name in names
+        if ">>>" not in (getattr(importlib.import_module(module), name).__doc__ or "")
+    ]
+    assert not missing, f"public names without a docstring example: {missing}"

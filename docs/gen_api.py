@@ -1,0 +1,71 @@
+"""Write docs/api.md from the docstrings of the public names (run: python docs/gen_api.py).
+
+``tests/test_docs.py`` regenerates the page and fails when the committed one is stale, and checks
+that every listed name has a docstring.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+import sys
+from pathlib import Path
+
+# module -> the public names documented from it (policyprune's top level first)
+SECTIONS: dict[str, list[str]] = {
+    "policyprune": [
+        "get_adapter", "register_adapter", "available_adapters", "score_blocks", "PruneConfig",
+        "insert_gates", "remove_gates", "GateSet", "finalize", "PruneResult", "selection_result",
+        "apply_prune", "save_pruned", "load_pruned", "prune_and_finetune", "ConsistencyDistiller",
+        "DistillConfig", "export", "analyze",
+    ],
+    "policyprune.adapter": ["Adapter", "Block", "BlockGroup", "DenoiserInputs"],
+    "policyprune.scheme": ["plan_scheme", "parse_runs", "keep_masks", "NMGroup"],
+    "policyprune.width": ["prune_mlp_width"],
+    "policyprune.schedules": ["DiscreteSchedule", "EDMSchedule"],
+    "policyprune.solvers": ["get_solver"],
+    "policyprune.sampling": ["ConsistencySampler", "DDIMSampler", "DDPMSampler", "EDMSampler"],
+    "policyprune.distill": ["distill"],
+    "policyprune.bench": ["PolicySpec", "compare"],
+}
+
+
+def first_paragraph(doc: str) -> str:
+    return inspect.cleandoc(doc).split("\n\n", 1)[0].replace("\n", " ")
+
+
+def signature(obj: object) -> str:
+    try:
+        return str(inspect.signature(obj))
+    except (TypeError, ValueError):
+        return ""
+
+
+def render() -> str:
+    lines = [
+        "# API reference",
+        "",
+        "Generated from the docstrings by `python docs/gen_api.py`; each docstring holds a short "
+        "example.",
+        "",
+    ]
+    for module_name, names in SECTIONS.items():
+        module = importlib.import_module(module_name)
+        lines += [f"## `{module_name}`", ""]
+        for name in names:
+            obj = getattr(module, name)
+            kind = "class" if inspect.isclass(obj) else "def"
+            lines += [f"### `{name}`", "", f"`{kind} {name}{signature(obj)}`", ""]
+            lines += [first_paragraph(obj.__doc__ or ""), ""]
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def main() -> int:
+    out = Path(__file__).with_name("api.md")
+    out.write_text(render())
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
