@@ -205,7 +205,7 @@ def _model_args(p: argparse.ArgumentParser) -> None:
 def _check_out(path: str | None, flag: str, suffix: str | None = None) -> None:
     if path is None:
         return
-    from .deploy.atomic import check_output_path
+    from .atomic import check_output_path
 
     try:
         out = check_output_path(path, flag)

@@ -65,6 +65,7 @@ import torch
 from torch import Tensor, nn
 
 from .adapter import Adapter, Conditioning, check_denoiser_output, get_adapter
+from .atomic import atomic_path
 from .sampling import ConsistencySampler, check_kinds
 from .schedules import Schedule
 from .solvers import STOCHASTIC, default_skip, get_solver, guided
@@ -641,14 +642,10 @@ def _unflatten_optimizer(meta: dict[str, Any], tensors: dict[str, Tensor]) -> di
 
 
 def _atomic_write(path: Path, write: Callable[[Path], Any]) -> None:
+    # Checkpoints may go into a run folder that does not exist yet.
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
+    with atomic_path(path, "checkpoint") as tmp:
         write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 # ---- reference driver ----------------------------------------------------------------------------

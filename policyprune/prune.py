@@ -22,7 +22,6 @@ from __future__ import annotations
 import copy
 import json
 import os
-import tempfile
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -31,6 +30,7 @@ from typing import Any
 from torch import nn
 
 from .adapter import Adapter, get_adapter
+from .atomic import atomic_path
 from .gates import GateSet, get_gates, remove_gates
 
 FORMAT_VERSION = 1
@@ -215,18 +215,6 @@ def selection_result(
     )
 
 
-def _atomic_write(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-
-
 def save_pruned(model: nn.Module, result: PruneResult, directory: str | os.PathLike) -> Path:
     """Write ``model.safetensors`` and ``prune.json`` into ``directory`` (created if missing),
     each atomically (temp file + rename), so an interrupted save leaves the old files intact.
@@ -240,8 +228,10 @@ def save_pruned(model: nn.Module, result: PruneResult, directory: str | os.PathL
         raise ValueError(f"directory: parent {out.parent} does not exist")
     out.mkdir(exist_ok=True)
     state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
-    _atomic_write(out / "model.safetensors", lambda p: save_file(state, p))
-    _atomic_write(out / "prune.json", lambda p: Path(p).write_text(result.to_json()))
+    with atomic_path(out / "model.safetensors", "model file") as tmp:
+        save_file(state, str(tmp))
+    with atomic_path(out / "prune.json", "prune result") as tmp:
+        tmp.write_text(result.to_json())
     return out
 
 

@@ -31,10 +31,10 @@ from pathlib import Path
 from typing import Any
 
 from policyprune.adapters.dpt.presets import PRESETS
+from policyprune.atomic import atomic_path
 from policyprune.bench import analyze, machine_info
 from policyprune.bench.analysis import Analysis
 from policyprune.bench.report import fmt_ms
-from policyprune.deploy.atomic import atomic_path
 
 HERE = Path(__file__).resolve().parent
 BACKENDS = ["torch", "onnxruntime", "coreml"]

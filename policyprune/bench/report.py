@@ -14,7 +14,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from ..deploy.atomic import atomic_path, check_output_path
+from ..atomic import atomic_path, check_output_path
 from .analysis import Analysis, Comparison
 from .flops import FLOPS_NOTE
 

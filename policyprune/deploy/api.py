@@ -19,7 +19,7 @@ import numpy as np
 from torch import nn
 
 from ..adapter import Conditioning
-from .atomic import atomic_path, check_output_path
+from ..atomic import atomic_path, check_output_path
 from .coreml import CoreMLSpec, coreml_unavailable_reason, export_coreml, load_coreml
 from .onnx import OnnxSpec, export_onnx, ort_session, run_session
 from .parity import TOLERANCE, Parity, check_parity

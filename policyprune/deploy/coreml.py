@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .atomic import atomic_path
+from ..atomic import atomic_path
 from .onnx import ExportError, TensorInfo, root_cause
 from .tracing import quiet, traceable
 from .wrap import GraphModule

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .atomic import atomic_path
+from ..atomic import atomic_path
 from .tracing import quiet, traceable
 from .wrap import GraphModule
 

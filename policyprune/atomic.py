@@ -1,5 +1,7 @@
 """Atomic output paths: write to a temp name in the target's directory, then ``os.replace``.
 
+Every writer uses it: pruned models, distillation checkpoints, exported graphs, reports.
+
 A reader never sees a half-written model: the final name appears only once the file (or the
 ``.mlpackage`` directory) is complete, and a failure removes the temp copy.
 
