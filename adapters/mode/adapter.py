@@ -243,6 +243,28 @@ class MoDEAdapter(Adapter):
         n = len(get_submodule(policy, CONTAINER))
         return torch.stack([self.block_selection_frequency(policy, i, sigmas) for i in range(n)])
 
+    def active_parameters(self, policy: nn.Module) -> int:
+        """Parameters one eval-mode denoiser call reads when only the ``top_k`` routed experts
+        run: all of ``policy``'s parameters (shared ones once) less ``num_experts - top_k``
+        experts per block and less ``inner_model.gripper_embed`` (defined, never called: kept
+        so checkpoints load). Experts of a block have equal sizes unless width-pruned; then
+        the smallest ones are subtracted (an upper bound over routings).
+
+        (Our forward evaluates every expert densely with exact-zero weights for the unselected
+        ones, so a parameter-read count would include them; this is the sparse MoE's count.)
+        """
+        from policyprune.prune import count_parameters
+
+        k = self.top_k(policy)
+        total = count_parameters(policy)
+        for block in get_submodule(policy, CONTAINER):
+            sizes = sorted(sum(p.numel() for p in e.parameters()) for e in _experts(block))
+            total -= sum(sizes[: max(len(sizes) - k, 0)])
+        unused = getattr(policy.inner_model, "gripper_embed", None)
+        if isinstance(unused, nn.Module):
+            total -= sum(p.numel() for p in unused.parameters())
+        return int(total)
+
     def matrix_weights(
         self, policy: nn.Module, block: Block, names: list[str]
     ) -> dict[str, float] | None:

@@ -167,6 +167,18 @@ class DenoiserGraph(GraphModule):
         self.batch_axes = dict.fromkeys(self.input_names, 0)
         self._examples = {"sample": sample, "t": t, **dict(zip(names, tensors.values()))}
 
+    def example_inputs(
+        self, batch: int = 1, generator: torch.Generator | None = None
+    ) -> dict[str, Tensor]:
+        """As the base class, but ``t`` is drawn from the template's own values: a fresh
+        ``randn`` would give negative EDM sigmas (invalid) and non-grid DDPM steps."""
+        out = super().example_inputs(batch, generator)
+        template = self._examples["t"].reshape(-1)
+        gdev = generator.device if generator is not None else torch.device("cpu")
+        idx = torch.randint(0, template.numel(), (batch,), generator=generator, device=gdev)
+        out["t"] = template[idx.to(template.device)]
+        return out
+
     def forward(self, *inputs: Tensor) -> Tensor:
         # One varargs signature for every wrapper: the exporters give one spec per input.
         sample, t, *cond = inputs
@@ -175,7 +187,10 @@ class DenoiserGraph(GraphModule):
 
 
 class PrepareGraph(GraphModule):
-    """``adapter.prepare_condition(policy, cond)``'s tensor entries, sorted by key.
+    """The tensor entries ``adapter.prepare_condition(policy, cond)`` adds or changes.
+
+    Entries passed through unchanged (MDT-V keeps ``goal`` and ``state_images`` beside its
+    ``context``) are not outputs: a graph may not name one tensor as both input and output.
 
     >>> # PrepareGraph(policy, adapter, cond).output_names == ("context", ...)
     """
@@ -191,7 +206,12 @@ class PrepareGraph(GraphModule):
         self._examples = dict(zip(self.input_names, tensors.values()))
         with torch.no_grad():
             out, _ = split_condition(adapter.prepare_condition(policy, dict(cond)))
-        self.out_keys = tuple(out)
+        self.out_keys = tuple(k for k, v in out.items() if tensors.get(k) is not v)
+        if not self.out_keys:
+            raise ValueError(
+                f"{type(adapter).__name__}.prepare_condition: expected at least one new or "
+                f"changed tensor entry, got the inputs back unchanged ({sorted(out)})"
+            )
         self.output_names = _unique_names(self.out_keys, ())
 
     def forward(self, *cond: Tensor) -> tuple[Tensor, ...]:
