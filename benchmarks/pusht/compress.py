@@ -1,0 +1,290 @@
+"""One compression cell: select blocks, recover, distil, and build the samplers to evaluate.
+
+Only the library's public API is used: :func:`policyprune.insert_gates` / :func:`finalize`
+(learned N:M gates), :func:`policyprune.selection_result` + :func:`apply_prune` (score-only
+and first-N baselines), :class:`policyprune.ConsistencyDistiller` + :func:`policyprune.distill.distill`
+(consistency distillation) and the samplers of :mod:`policyprune.sampling`.
+
+Pipeline of a LightDP cell (two stages, each saved so a rerun resumes):
+
+1. *prune*: gates on a copy of the teacher, trained jointly with the weights on the DDPM loss
+   while tau anneals (``gate_steps``); :func:`finalize`; then the cut model is fine-tuned on the
+   same loss with an EMA (``finetune_steps``). Baselines replace the gates with a fixed
+   selection and fine-tune for ``gate_steps + finetune_steps``;
+2. *distil*: consistency distillation of the stage-1 model from the teacher (DDIM solver, skip
+   10, EMA target 0.95 -> 0.999) for ``distill_steps``; sampled with 4 or 1 steps.
+
+Example:
+    >>> Budget().scaled(2).distill_steps
+    3000
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+import policyprune as pp
+from policyprune.distill import ConsistencyDistiller, DistillConfig, distill
+from policyprune.sampling import ConsistencySampler, DDIMSampler, DDPMSampler
+
+from .policy import ModelConfig, ema_decay, ema_update, write_json
+from .train_teacher import Data, diffusion_loss
+
+
+@dataclass(frozen=True)
+class Budget:
+    """Optimisation steps and rates of one cell (``--budget`` scales the step counts)."""
+
+    gate_steps: int = 1000
+    finetune_steps: int = 500
+    distill_steps: int = 1500
+    batch_size: int = 64
+    lr: float = 1e-4
+    distill_lr: float = 1e-4
+    seed: int = 0
+
+    def scaled(self, factor: float) -> Budget:
+        """Step counts times ``factor`` (at least 1 each)."""
+        return dataclasses.replace(
+            self,
+            **{
+                k: max(1, round(getattr(self, k) * factor))
+                for k in ("gate_steps", "finetune_steps", "distill_steps")
+            },
+        )
+
+
+class Batches:
+    """Re-iterable random training batches (one pass = ``len(train) // batch_size`` batches).
+
+    Pass ``n`` draws a fresh, seeded permutation, so a resumed distillation sees new data.
+    """
+
+    def __init__(self, data: Data, batch_size: int, seed: int) -> None:
+        self.data, self.batch_size, self.seed, self.epoch = data, batch_size, seed, 0
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        rng = np.random.default_rng([self.seed, self.epoch])
+        self.epoch += 1
+        perm = rng.permutation(len(self.data.train))
+        for i in range(len(perm) // self.batch_size):
+            yield self.data.batch(perm[i * self.batch_size : (i + 1) * self.batch_size])
+
+
+def _bar(label: str, total: int, show: bool) -> Any:
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    return Progress(
+        TextColumn(f"[bold]{label}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("loss {task.fields[loss]:.4f}"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        disable=not show,
+    )
+
+
+def train_denoiser(
+    model: nn.Module,
+    data: Data,
+    schedule: Any,
+    steps: int,
+    lr: float,
+    seed: int,
+    *,
+    gates: pp.GateSet | None = None,
+    use_ema: bool = True,
+    label: str = "train",
+    batch_size: int = 64,
+    progress: bool = True,
+) -> nn.Module:
+    """DDPM-loss training of ``model`` (and its gates); returns the EMA copy (or the model).
+
+    With gates, progress goes 0 -> 1 over ``steps`` (tau anneals) and no EMA is kept: the gated
+    model carries hooks that a copy would still route through the original gates.
+    """
+    model.train()
+    params = gates.param_groups(lr) if gates is not None else model.parameters()
+    opt = torch.optim.AdamW(params, lr=lr, betas=(0.9, 0.95), weight_decay=1e-3)
+    ema = copy.deepcopy(model).eval().requires_grad_(False) if use_ema and gates is None else None
+    it = iter(_forever(Batches(data, batch_size, seed)))
+    with _bar(label, steps, progress) as bar:
+        task = bar.add_task(label, total=steps, loss=float("nan"))
+        for step in range(steps):
+            if gates is not None:
+                gates.step(step / max(1, steps - 1))
+            torch.manual_seed(seed * 7919 + step)
+            gen = torch.Generator().manual_seed(seed * 1_000_003 + step)
+            loss = diffusion_loss(model, schedule, next(it), gen)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            if ema is not None:
+                ema_update(ema, model, ema_decay(step + 1))
+            bar.update(task, advance=1, loss=float(loss.detach()))
+    model.eval()
+    return ema if ema is not None else model
+
+
+def _forever(batches: Batches) -> Iterator[dict[str, Any]]:
+    while True:
+        yield from batches
+
+
+# ---- stage 1: which blocks stay -----------------------------------------------------------------
+def prune_stage(
+    teacher: nn.Module,
+    scheme: str,
+    selection: str,
+    data: Data,
+    cfg: ModelConfig,
+    budget: Budget,
+    progress: bool = True,
+) -> tuple[nn.Module, pp.PruneResult, dict[str, Any]]:
+    """``selection``: ``learned`` (gates), ``svd`` (score only) or ``first`` (first-N)."""
+    t0, schedule = time.time(), cfg.schedule()
+    student = copy.deepcopy(teacher).requires_grad_(True)  # the teacher itself stays frozen
+    if selection == "learned":
+        gates = pp.insert_gates(student, pp.PruneConfig(scheme=scheme))
+        train_denoiser(
+            student,
+            data,
+            schedule,
+            budget.gate_steps,
+            budget.lr,
+            budget.seed,
+            gates=gates,
+            label=f"gates {scheme}",
+            batch_size=budget.batch_size,
+            progress=progress,
+        )
+        pruned, result = pp.finalize(student)
+        steps = budget.finetune_steps
+    elif selection in ("svd", "first"):
+        result = pp.selection_result(teacher, scheme, method=selection)
+        pruned = pp.apply_prune(student, result)
+        steps = budget.gate_steps + budget.finetune_steps  # same total as the gated run
+    else:
+        raise ValueError(f"selection: expected 'learned', 'svd' or 'first', got {selection!r}")
+    model = train_denoiser(
+        pruned,
+        data,
+        schedule,
+        steps,
+        budget.lr,
+        budget.seed + 1,
+        label=f"finetune {scheme} ({selection})",
+        batch_size=budget.batch_size,
+        progress=progress,
+    )
+    meta = {
+        "scheme": scheme,
+        "selection": selection,
+        "kept": result.kept,
+        "probabilities": result.probabilities,
+        "minutes": (time.time() - t0) / 60,
+    }
+    return model, result, meta
+
+
+# ---- stage 2: step distillation ------------------------------------------------------------------
+def distill_stage(
+    teacher: nn.Module,
+    student: nn.Module,
+    data: Data,
+    cfg: ModelConfig,
+    budget: Budget,
+    checkpoint: Path,
+    progress: bool = True,
+) -> tuple[nn.Module, dict[str, Any]]:
+    """Consistency-distil ``student`` from ``teacher``; resumes from ``checkpoint``."""
+    t0 = time.time()
+    dcfg = DistillConfig(total_steps=budget.distill_steps, seed=budget.seed)
+    student.requires_grad_(True)  # stage 1 hands over a frozen EMA copy
+    distiller = ConsistencyDistiller(teacher.eval(), student.train(), cfg.schedule(), config=dcfg)
+    opt = torch.optim.AdamW(
+        student.parameters(), lr=budget.distill_lr, betas=(0.9, 0.95), weight_decay=1e-3
+    )
+    if checkpoint.exists():
+        distiller.load(checkpoint, opt)
+    left = budget.distill_steps - distiller.step
+    batches = Batches(data, budget.batch_size, budget.seed + 2 + distiller.step)
+    losses = []
+    if left > 0:
+        losses = distill(
+            distiller,
+            batches,
+            left,
+            opt,
+            checkpoint=checkpoint,
+            checkpoint_every=250,
+            progress=progress,
+        )
+    meta = {
+        "distill": distiller.config.to_dict(),
+        "steps": distiller.step,
+        "final_loss": float(np.mean(losses[-50:])) if losses else None,
+        "minutes": (time.time() - t0) / 60,
+    }
+    return distiller.target.eval(), meta
+
+
+def consistency_sampler(
+    model: nn.Module, cfg: ModelConfig, nfe: int, distill_meta: dict[str, Any]
+) -> ConsistencySampler:
+    """The multistep consistency sampler with the distillation's resolved settings."""
+    d = distill_meta["distill"]
+    return ConsistencySampler(
+        model,
+        pp.get_adapter(model),
+        cfg.schedule(),
+        nfe,
+        skip=d["skip"],
+        sigma_data=d["sigma_data"],
+        time_scale=d["time_scale"],
+    )
+
+
+def teacher_sampler(model: nn.Module, cfg: ModelConfig, kind: str, nfe: int) -> nn.Module:
+    """``ddpm`` (the teacher's own ancestral sampler) or ``ddim`` with ``nfe`` steps."""
+    cls = {"ddpm": DDPMSampler, "ddim": DDIMSampler}[kind]
+    return cls(model, pp.get_adapter(model), cfg.schedule(), nfe)
+
+
+def save_stage(
+    directory: Path, model: nn.Module, result: pp.PruneResult, meta: dict[str, Any]
+) -> None:
+    """Pruned weights (``save_pruned``) + ``stage.json``; the JSON is written last, so its
+    presence means the stage finished."""
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    pp.save_pruned(model, result, directory)
+    write_json(directory / "stage.json", meta)
+
+
+def load_stage(
+    directory: Path, teacher_cfg: ModelConfig
+) -> tuple[nn.Module, pp.PruneResult, dict[str, Any]] | None:
+    """:func:`save_stage`'s output rebuilt on a fresh teacher architecture, or ``None``."""
+    if not (directory / "stage.json").is_file():
+        return None
+    model, result = pp.load_pruned(teacher_cfg.build(), directory)
+    return model.eval(), result, json.loads((directory / "stage.json").read_text())

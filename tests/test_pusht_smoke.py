@@ -1,0 +1,176 @@
+"""Push-T benchmark: dataset layouts, the env-side observation, the runner, and one smoke sweep.
+
+The sweep test (``slow``, ~2 min on 2 CPU cores) runs load -> train -> prune -> distill ->
+export -> evaluate end to end on a tiny model and 2 eval states.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("zarr")
+pytest.importorskip("gym_pusht")
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # benchmarks/ is run from the repository root, not installed
+    sys.path.insert(0, str(ROOT))
+
+import zarr  # noqa: E402
+
+from benchmarks.pusht.env_runner import load_eval_states, run_policy  # noqa: E402
+from benchmarks.pusht.obs import KEYPOINTS_LOCAL, keypoints_from_state, load_lowdim  # noqa: E402
+
+PUSHT = ROOT.parent / "shared/datasets/pusht"
+EXPERT, STATES = PUSHT / "pusht_expert_train.zarr", PUSHT / "pusht_eval_states.json"
+need_data = pytest.mark.skipif(not EXPERT.exists(), reason="shared Push-T dataset not present")
+
+
+def human_layout_store(path: Path, n_eps: int = 3, length: int = 12) -> Path:
+    """A store shaped like Diffusion Policy's ``pusht_cchi_v7_replay.zarr``: keys img, state,
+    keypoint, action, n_contacts; no root attributes; pymunk's unwrapped block angle."""
+    rng = np.random.default_rng(0)
+    n = n_eps * length
+    state = np.column_stack([rng.uniform(50, 450, (n, 4)), rng.uniform(-9, 9, n)])
+    root = zarr.open(str(path), mode="w")
+    root.create_dataset("data/state", data=state.astype(np.float32))
+    root.create_dataset(
+        "data/keypoint", data=keypoints_from_state(state.astype(np.float32)).astype(np.float32)
+    )
+    root.create_dataset("data/action", data=rng.uniform(0, 512, (n, 2)).astype(np.float32))
+    root.create_dataset("data/n_contacts", data=np.zeros((n, 1), np.float32))
+    root.create_dataset("data/img", data=np.zeros((n, 4, 4, 3), np.uint8))
+    root.create_dataset("meta/episode_ends", data=np.arange(1, n_eps + 1) * length)
+    return path
+
+
+# ---- data -----------------------------------------------------------------------------------------
+def test_human_layout_loads_unchanged(tmp_path):
+    buf = load_lowdim(human_layout_store(tmp_path / "pusht_cchi_v7_replay.zarr"))
+    assert buf.data["obs"].shape == (36, 20) and buf.n_episodes == 3
+    np.testing.assert_allclose(buf.data["obs"][:, 18:], buf.data["state"][:, :2])
+
+
+def test_wrong_keypoints_are_refused(tmp_path):
+    path = human_layout_store(tmp_path / "h.zarr")
+    root = zarr.open(str(path), mode="r+")
+    root["data/keypoint"][:] = root["data/keypoint"][:] + 3.0
+    with pytest.raises(ValueError, match="9-keypoint formula"):
+        load_lowdim(path)
+
+
+def test_missing_observation_key(tmp_path):
+    root = zarr.open(str(tmp_path / "x.zarr"), mode="w")
+    root.create_dataset("data/state", data=np.zeros((4, 5), np.float32))
+    root.create_dataset("data/action", data=np.zeros((4, 2), np.float32))
+    root.create_dataset("meta/episode_ends", data=np.array([4]))
+    with pytest.raises(ValueError, match=r"missing data keys \['keypoint'\]"):
+        load_lowdim(tmp_path / "x.zarr")
+
+
+@need_data
+def test_expert_store_obs_matches_formula():
+    buf = load_lowdim(EXPERT)
+    assert buf.data["obs"].shape == (25808, 20)
+    local = np.asarray(zarr.open(str(EXPERT), mode="r").attrs["dp_block_keypoints_local"])
+    np.testing.assert_allclose(local, KEYPOINTS_LOCAL, atol=0)
+
+
+@pytest.mark.parametrize(
+    "content,match",
+    [
+        ({"test": [[1, 2, 3, 4]] * 3}, r"shape \(S, 5\)"),
+        ({"held_out": [[1, 2, 3, 4, 5]]}, "expected a key 'test'"),
+        ({"test": [[1, 2, 3, 4, "x"]]}, "numeric"),
+        ({"test": []}, "shape"),
+    ],
+)
+def test_bad_eval_state_files(tmp_path, content, match):
+    p = tmp_path / "states.json"
+    p.write_text(json.dumps(content))
+    with pytest.raises(ValueError, match=match):
+        load_eval_states(p)
+
+
+@need_data
+def test_eval_states_file():
+    assert load_eval_states(STATES).shape == (50, 5)
+    assert load_eval_states(STATES, "held_out").shape == (50, 5)
+
+
+# ---- env: observation and protocol ------------------------------------------------------------------
+@need_data
+def test_replayed_expert_sees_dataset_observations():
+    """Open-loop replay of episode 0 through the runner: the env-side 20-D obs equals the
+    dataset's (so state -> keypoints matches data/keypoint) and the episode succeeds."""
+    buf = load_lowdim(EXPERT)
+    ep = buf.episode(0)
+    reset = zarr.open(str(EXPERT), mode="r").attrs["reset_to_state"][0]
+    seen, t = [], [0]
+
+    def replay(obs):
+        seen.append(obs[0, -1].copy())
+        a = ep["action"][t[0] : t[0] + 8]
+        a = np.concatenate([a, np.repeat(a[-1:], 8 - len(a), 0)]) if len(a) < 8 else a
+        t[0] += 8
+        return a[None]
+
+    r = run_policy(replay, np.array([reset]), progress=False)
+    assert r.success[0] and r.score[0] == 1.0
+    for k, obs in enumerate(seen):  # the obs before chunk k is dataset row 8 k
+        np.testing.assert_allclose(obs, ep["obs"][8 * k], atol=1e-2)
+
+
+@need_data
+def test_runner_protocol_batches_and_stops_at_300():
+    states = load_eval_states(STATES)[:3]
+    calls = []
+
+    def still(obs):
+        calls.append(obs.shape)
+        np.testing.assert_array_equal(obs[:, 0], obs[:, 1]) if len(calls) == 1 else None
+        return np.repeat(obs[:, -1:, 18:20], 8, axis=1)  # hold the agent in place
+
+    r = run_policy(still, states, progress=False)
+    assert r.steps.tolist() == [300, 300, 300]
+    assert calls[0] == (3, 2, 20) and len(calls) == 38  # ceil(300 / 8) batched calls
+    assert (r.score >= 0).all() and (r.score <= 1).all() and not r.success.any()
+
+
+# ---- the whole pipeline -------------------------------------------------------------------------------
+@pytest.mark.slow
+@need_data
+def test_smoke_sweep_end_to_end(tmp_path):
+    """load -> train -> prune -> distill -> export -> evaluate, tiny (slow: ~2 min)."""
+    from benchmarks.pusht.sweep import main
+
+    run = tmp_path / "smoke"
+    main(["--smoke", "--run", str(run)])
+    cells = {p.stem: json.loads(p.read_text()) for p in (run / "cells").glob("*.json")}
+    assert {
+        "teacher-ddpm10",
+        "teacher-ddim4",
+        "lightdp-2-4-cm4",
+        "lightdp-2-4-cm1",
+        "gates-2-4-ddim4",
+        "first-2-4-cm4",
+        "svd-2-4-cm4",
+    } <= set(cells)
+    assert cells["lightdp-2-4-cm4"]["depth"] == 2 and cells["teacher-ddpm10"]["depth"] == 4
+    assert cells["first-2-4-cm4"]["meta"]["prune"]["kept"] == {"decoder": [0, 1]}
+    for c in cells.values():
+        assert 0.0 <= c["eval"]["mean_score"] <= 1.0 and c["gflops"] > 0
+    lat = json.loads((run / "latency.json").read_text())["cells"]
+    assert set(lat) == set(cells) and all(v["median_ms"] > 0 for v in lat.values())
+    assert lat["lightdp-2-4-cm1"]["median_ms"] < lat["teacher-ddpm10"]["median_ms"]
+    table = json.loads((run / "results" / "pusht_table2.json").read_text())
+    assert len(table["rows"]) == len(cells)
+    assert "DP-T-D2/2-4" in (run / "results" / "pusht_table2.md").read_text()
+    # Resumable: a second run finds the teacher and every cell done and recomputes nothing.
+    before = {p: p.stat().st_mtime for p in (run / "cells").glob("*.json")}
+    main(["--smoke", "--run", str(run), "--no-latency"])
+    assert {p: p.stat().st_mtime for p in (run / "cells").glob("*.json")} == before
