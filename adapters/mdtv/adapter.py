@@ -124,19 +124,6 @@ def _first_linear(module: nn.Module) -> nn.Linear:
     raise ValueError(f"{type(module).__name__}: expected an nn.Linear inside, found none")
 
 
-def load_presets(package: str) -> dict[str, Callable[..., Any]]:
-    """``package.presets.PRESETS``, or ``{}`` when that module does not exist (yet)."""
-    import importlib
-
-    try:
-        module = importlib.import_module(f"{package}.presets")
-    except ModuleNotFoundError as err:
-        if err.name == f"{package}.presets":
-            return {}
-        raise
-    return dict(module.PRESETS)
-
-
 class MDTVAdapter(Adapter):
     """Adapter for MDT-V (EDM ``GCDenoiser`` around ``MDTVTransformer``); see the module doc."""
 
@@ -309,5 +296,7 @@ class MDTVAdapter(Adapter):
                 setattr(parent, attr, depth)
 
     def presets(self) -> dict[str, Callable[..., Any]]:
-        """Built-in paper-config models (``adapters/mdtv/presets.py``), ``{}`` until it exists."""
-        return load_presets(__package__ or "policyprune.adapters.mdtv")
+        """Built-in paper-config models for ``policyprune analyze`` (random weights, stand-ins)."""
+        from .presets import PRESETS
+
+        return PRESETS

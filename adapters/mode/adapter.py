@@ -146,19 +146,6 @@ def _block_problem(block: nn.Module) -> str | None:
     return None
 
 
-def load_presets(package: str) -> dict[str, Callable[..., Any]]:
-    """``package.presets.PRESETS``, or ``{}`` when that module does not exist (yet)."""
-    import importlib
-
-    try:
-        module = importlib.import_module(f"{package}.presets")
-    except ModuleNotFoundError as err:
-        if err.name == f"{package}.presets":
-            return {}
-        raise
-    return dict(module.PRESETS)
-
-
 class MoDEAdapter(Adapter):
     """Adapter for MoDE (EDM ``GCDenoiser`` around ``MoDeDiT``); see the module doc."""
 
@@ -341,5 +328,7 @@ class MoDEAdapter(Adapter):
                 setattr(inner, attr, depth)
 
     def presets(self) -> dict[str, Callable[..., Any]]:
-        """Built-in paper-config models (``adapters/mode/presets.py``), ``{}`` until it exists."""
-        return load_presets(__package__ or "policyprune.adapters.mode")
+        """Built-in paper-config models for ``policyprune analyze`` (random weights, stand-ins)."""
+        from .presets import PRESETS
+
+        return PRESETS
