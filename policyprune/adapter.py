@@ -361,6 +361,29 @@ def get_adapter(policy_or_name: nn.Module | str, *, fallback: bool = True) -> Ad
     )
 
 
+def check_tensor_entries(cond: Any, wanted: Mapping[str, str], expected: str) -> None:
+    """Raise naming the entry when ``cond`` is not a dict holding a tensor under each key of
+    ``wanted`` (key -> shape description); ``expected`` describes the dict for the type error.
+
+    >>> check_tensor_entries({"goal": 1}, {"goal": "(B, 1, D)"}, "a dict with 'goal'")
+    Traceback (most recent call last):
+    ...
+    TypeError: cond['goal']: expected a tensor (B, 1, D), got int
+    """
+    if not isinstance(cond, Mapping):
+        raise TypeError(f"cond: expected {expected}, got {type(cond).__name__}")
+    for key, want in wanted.items():
+        if key not in cond:
+            raise ValueError(
+                f"cond['{key}']: missing (expected a {want} tensor); got keys "
+                f"{sorted(map(str, cond))}"
+            )
+        if not isinstance(cond[key], Tensor):
+            raise TypeError(
+                f"cond['{key}']: expected a tensor {want}, got {type(cond[key]).__name__}"
+            )
+
+
 def check_denoiser_output(sample: Tensor, out: Tensor, who: str) -> Tensor:
     """Raise when a denoiser's output does not have the sample's shape."""
     if out.shape != sample.shape:

@@ -64,7 +64,7 @@ Example:
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -77,6 +77,7 @@ from policyprune.adapter import (
     Conditioning,
     DenoiserInputs,
     as_time_tensor,
+    check_tensor_entries,
     get_submodule,
 )
 
@@ -185,24 +186,14 @@ class MDTVAdapter(Adapter):
     @staticmethod
     def check_condition(cond: Any) -> None:
         """Raise naming the entry when ``cond`` is not an MDT-V conditioning dict."""
-        if not isinstance(cond, Mapping):
-            raise TypeError(
-                "cond: expected a dict with 'state_images', 'goal' (and optionally 'modality'), "
-                f"got {type(cond).__name__}"
-            )
-        for key, want in (
-            ("state_images", "(B, n_obs_token * obs_seq_len, obs_dim)"),
-            ("goal", "(B, goal_seq_len, goal_dim)"),
-        ):
-            if key not in cond:
-                raise ValueError(
-                    f"cond['{key}']: missing (expected a {want} tensor); got keys "
-                    f"{sorted(map(str, cond))}"
-                )
-            if not isinstance(cond[key], Tensor):
-                raise TypeError(
-                    f"cond['{key}']: expected a tensor {want}, got {type(cond[key]).__name__}"
-                )
+        check_tensor_entries(
+            cond,
+            {
+                "state_images": "(B, n_obs_token * obs_seq_len, obs_dim)",
+                "goal": "(B, goal_seq_len, goal_dim)",
+            },
+            "a dict with 'state_images', 'goal' (and optionally 'modality')",
+        )
         if "modality" in cond and not isinstance(cond["modality"], str):
             raise TypeError(
                 "cond['modality']: expected a str ('lang' or another modality name), "

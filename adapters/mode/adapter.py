@@ -51,7 +51,7 @@ Example:
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -64,6 +64,7 @@ from policyprune.adapter import (
     Conditioning,
     DenoiserInputs,
     as_time_tensor,
+    check_tensor_entries,
     get_submodule,
 )
 
@@ -270,23 +271,11 @@ class MoDEAdapter(Adapter):
     @staticmethod
     def check_condition(cond: Any) -> None:
         """Raise naming the entry when ``cond`` is not a MoDE conditioning dict."""
-        if not isinstance(cond, Mapping):
-            raise TypeError(
-                f"cond: expected a dict with 'state_images' and 'goal', got {type(cond).__name__}"
-            )
-        for key, want in (
-            ("state_images", "(B, 2, obs_dim)"),
-            ("goal", "(B, goal_seq_len, goal_dim)"),
-        ):
-            if key not in cond:
-                raise ValueError(
-                    f"cond['{key}']: missing (expected a {want} tensor); got keys "
-                    f"{sorted(map(str, cond))}"
-                )
-            if not isinstance(cond[key], Tensor):
-                raise TypeError(
-                    f"cond['{key}']: expected a tensor {want}, got {type(cond[key]).__name__}"
-                )
+        check_tensor_entries(
+            cond,
+            {"state_images": "(B, 2, obs_dim)", "goal": "(B, goal_seq_len, goal_dim)"},
+            "a dict with 'state_images' and 'goal'",
+        )
 
     def denoise(self, policy: nn.Module, sample: Tensor, t: Tensor, cond: Conditioning) -> Tensor:
         self.check_condition(cond)
