@@ -268,9 +268,14 @@ class Schedule:
     def _noise_coeffs(self, n: Positions, like: Tensor) -> tuple[Tensor | float, Tensor | float]:
         raise NotImplementedError
 
-    def _index(self, table: Tensor, n: Positions, like: Tensor) -> Tensor | float:
+    def _index(
+        self, table: Tensor, values: tuple[float, ...], n: Positions, like: Tensor
+    ) -> Tensor | float:
+        # An int position reads the python-float mirror ``values`` of ``table``: under
+        # torch.export, ``float(table[n])`` would become a data-dependent scalar
+        # (``_local_scalar_dense``), and ``math.sqrt`` of it has no ONNX lowering.
         if isinstance(n, int):
-            return float(table[n])
+            return values[n]
         # the table in the sample's dtype on its device (no float64 on devices lacking it)
         return _broadcast(table.to(device=like.device, dtype=like.dtype)[n.to(like.device)], like)
 
@@ -336,6 +341,7 @@ class DiscreteSchedule(Schedule):
         self.prediction_type = prediction_type
         self.clip_sample = None if clip_sample is None else float(clip_sample)
         self._abar = torch.cat([ac.new_ones(1), ac])  # (T+1,): position 0 is clean
+        self._abar_values = tuple(self._abar.tolist())  # python floats, see Schedule._index
 
     @classmethod
     def from_betas(cls, betas: Tensor | Sequence[float], **kwargs: Any) -> DiscreteSchedule:
@@ -424,7 +430,7 @@ class DiscreteSchedule(Schedule):
         1.0
         """
         self._check_n(n)
-        return float(self._abar[n])
+        return self._abar_values[n]
 
     def t_value(self, n: int) -> int:
         self._check_n(n)
@@ -440,7 +446,7 @@ class DiscreteSchedule(Schedule):
         return (n.long() - 1).clamp(min=0)  # (B,) int64 DDPM timesteps
 
     def _noise_coeffs(self, n: Positions, like: Tensor) -> tuple[Tensor | float, Tensor | float]:
-        abar = self._index(self._abar, n, like)
+        abar = self._index(self._abar, self._abar_values, n, like)
         if isinstance(abar, float):
             return math.sqrt(abar), math.sqrt(1.0 - abar)
         return abar.sqrt(), (1.0 - abar).sqrt()
@@ -541,6 +547,7 @@ class EDMSchedule(Schedule):
         if not (isinstance(sigma_data, (int, float)) and sigma_data > 0):
             raise ValueError(f"sigma_data: expected a float > 0, got {sigma_data!r}")
         self.sigmas = torch.cat([s.new_zeros(1), s])  # (N+1,): position 0 is clean
+        self._sigma_values = tuple(self.sigmas.tolist())  # python floats, see Schedule._index
         self.sigma_data = float(sigma_data)
         self.default_sigma_data = self.sigma_data
 
@@ -600,17 +607,17 @@ class EDMSchedule(Schedule):
     @property
     def sigma_min(self) -> float:
         """Smallest positive sigma."""
-        return float(self.sigmas[1])
+        return self._sigma_values[1]
 
     @property
     def sigma_max(self) -> float:
         """Largest sigma."""
-        return float(self.sigmas[-1])
+        return self._sigma_values[-1]
 
     def sigma_value(self, n: int) -> float:
         """Sigma at position ``n`` (0.0 at the clean position)."""
         self._check_n(n)
-        return float(self.sigmas[n])
+        return self._sigma_values[n]
 
     def t_value(self, n: int) -> float:
         return self.sigma_value(max(n, 1))
@@ -625,7 +632,7 @@ class EDMSchedule(Schedule):
         return self.sigmas.to(device=n.device, dtype=dtype)[n]  # (B,) sigmas
 
     def _noise_coeffs(self, n: Positions, like: Tensor) -> tuple[Tensor | float, Tensor | float]:
-        return 1.0, self._index(self.sigmas, n, like)
+        return 1.0, self._index(self.sigmas, self._sigma_values, n, like)
 
     def noise_values(self, n: int) -> tuple[float, float]:
         return 1.0, self.sigma_value(n)
@@ -635,7 +642,7 @@ class EDMSchedule(Schedule):
 
     def sigma(self, n: Positions, like: Tensor) -> Tensor | float:
         """Sigma at positions ``n`` broadcast like ``like`` (a float for an int ``n``)."""
-        return self._index(self.sigmas, n, like)
+        return self._index(self.sigmas, self._sigma_values, n, like)
 
     def to_x0(self, model_out: Tensor, x_t: Tensor, n: Positions) -> Tensor:
         return model_out  # the EDM wrapper outputs the denoised action

@@ -80,6 +80,18 @@ def test_nfe1_parity(tmp_path):
     assert [t.name for t in result.spec.inputs] == ["cond", "noise"]
 
 
+@pytest.mark.parametrize("sampler_cls", [DDIMSampler, DDPMSampler])
+def test_teacher_samplers_export_with_parity(tmp_path, sampler_cls):
+    # Regression: an int-position schedule lookup used to trace as a data-dependent scalar
+    # whose sqrt has no ONNX lowering (DispatchError: _sym_sqrt), so no DDPM-family teacher
+    # sampler could be exported. clip_sample=1.0 as DP-T's teachers sample.
+    m = tiny_dpt(2, seed=6)
+    schedule = DiscreteSchedule.make(100, "squaredcos_cap_v2", clip_sample=1.0)
+    sampler = sampler_cls(m, pp.get_adapter(m), schedule, nfe=3)
+    result = export(sampler, tmp_path / "teacher.onnx", parity_draws=2)
+    assert result.parity.passed and result.parity.max_abs_err <= 1e-4
+
+
 @pytest.mark.slow
 def test_pruned_model_parity(tmp_path):
     m = tiny_dpt(4, seed=7).eval()

@@ -3,11 +3,10 @@
 * **params**: every parameter of the denoiser (``policyprune.bench.count_params``);
 * **GFLOPs**: ``policyprune.bench.count_flops`` of one batch-1 denoiser call (2 x MACs, attention
   included) times the sampler's network calls (NFE);
-* **latency**: the whole sampler (every step unrolled, weights shared) as one ONNX graph, timed in
-  ONNX Runtime on the CPU, batch 1, one intra-op thread, median of ``repeats`` runs after warm-up.
-  The graph comes from ``policyprune.deploy.export`` (parity-checked) when that works on this
-  sampler, else from the local TorchScript exporter below (recorded in ``exporter``). Numbers are
-  only comparable within one measuring run.
+* **latency**: the whole sampler (every step unrolled, weights shared) as one ONNX graph from
+  ``policyprune.deploy.export`` (parity-checked against torch), timed in ONNX Runtime on the CPU,
+  batch 1, one intra-op thread, median of ``repeats`` runs after warm-up. Numbers are only
+  comparable within one measuring run.
 
 Example:
     >>> import torch
@@ -25,7 +24,6 @@ from __future__ import annotations
 import os
 import statistics
 import time
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -34,28 +32,6 @@ import torch
 from torch import nn
 
 from .policy import ModelConfig
-
-
-class FlatSampler(nn.Module):
-    """``(noise, cond[, step_noise]) -> actions``: a sampler with plain tensor inputs."""
-
-    def __init__(self, sampler: nn.Module) -> None:
-        super().__init__()
-        self.sampler = sampler
-        self.uses_step_noise = bool(getattr(sampler, "needs_step_noise", False)) and sampler.nfe > 1
-
-    def forward(
-        self, noise: torch.Tensor, cond: torch.Tensor, step_noise: torch.Tensor | None = None
-    ) -> torch.Tensor:
-        return self.sampler(noise, {"cond": cond}, step_noise if self.uses_step_noise else None)
-
-    def example_inputs(self, cfg: ModelConfig, batch: int = 1) -> tuple[torch.Tensor, ...]:
-        g = torch.Generator().manual_seed(0)
-        noise = torch.randn(batch, cfg.horizon, cfg.action_dim, generator=g)
-        cond = torch.randn(batch, cfg.n_obs_steps, cfg.obs_dim, generator=g)
-        if not self.uses_step_noise:
-            return noise, cond
-        return noise, cond, torch.randn(self.sampler.step_noise_shape(batch), generator=g)
 
 
 def params_m(model: nn.Module) -> float:
@@ -83,69 +59,26 @@ def gflops(sampler: nn.Module, cfg: ModelConfig) -> float:
     return per_call.flops * sampler.network_calls / 1e9
 
 
-#: why ``policyprune.deploy`` was not used in this process (tried once, then skipped).
-_LIBRARY_EXPORT_FAILED: list[str] = []
-
-
-def export_sampler(sampler: nn.Module, cfg: ModelConfig, path: str | os.PathLike) -> dict[str, Any]:
-    """The whole sampler as ONNX at ``path`` (reused when present): ``policyprune.deploy``
-    first, the local TorchScript exporter if that fails. Returns what was used."""
+def export_sampler(sampler: nn.Module, path: str | os.PathLike) -> dict[str, Any]:
+    """The whole sampler as one parity-checked ONNX graph at ``path``
+    (``policyprune.deploy.export``; reused when present). Returns how it was made."""
     import json
+
+    from policyprune.deploy import export
 
     path = Path(path)
     sidecar = path.with_suffix(".json")  # how the file was made, for cached reuse
     if path.exists() and sidecar.exists():
         return json.loads(sidecar.read_text())
     path.parent.mkdir(parents=True, exist_ok=True)
-    info: dict[str, Any] | None = None
-    if not _LIBRARY_EXPORT_FAILED:
-        try:
-            from policyprune.deploy import export
-
-            r = export(sampler, path, "onnx")
-            info = {
-                "path": str(path),
-                "exporter": "policyprune.deploy",
-                "parity_max_abs_err": r.parity.max_abs_err if r.parity else None,
-            }
-        except Exception as err:  # the library exporter is new; the benchmark must not stop
-            _LIBRARY_EXPORT_FAILED.append(f"{type(err).__name__}: {str(err)[:300]}")
-    if info is None:
-        export_onnx(sampler, cfg, path)
-        info = {
-            "path": str(path),
-            "exporter": "local torch.onnx (TorchScript)",
-            "parity_max_abs_err": onnx_matches(sampler, cfg, path),
-            "library_export_error": _LIBRARY_EXPORT_FAILED[0],
-        }
+    result = export(sampler, path, "onnx")
+    info = {
+        "path": str(path),
+        "exporter": "policyprune.deploy",
+        "parity_max_abs_err": result.parity.max_abs_err if result.parity else None,
+    }
     sidecar.write_text(json.dumps(info))
     return info
-
-
-def export_onnx(sampler: nn.Module, cfg: ModelConfig, path: str | os.PathLike) -> Path:
-    """Write the whole sampler as one ONNX graph with the TorchScript exporter (reused when
-    the file exists); inputs ``noise``, ``cond`` and, when used, ``step_noise``."""
-    path = Path(path)
-    if path.exists():
-        return path
-    path.parent.mkdir(parents=True, exist_ok=True)
-    flat = FlatSampler(sampler).eval()
-    args = flat.example_inputs(cfg)
-    names = ["noise", "cond", "step_noise"][: len(args)]
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with warnings.catch_warnings(), torch.no_grad():
-        warnings.simplefilter("ignore")  # TorchScript tracer warnings on python-float steps
-        torch.onnx.export(
-            flat,
-            args,
-            str(tmp),
-            input_names=names,
-            output_names=["action"],
-            dynamo=False,
-            opset_version=17,
-        )
-    os.replace(tmp, path)
-    return path
 
 
 def ort_latency_ms(
@@ -178,24 +111,6 @@ def ort_latency_ms(
         "repeats": repeats,
         "threads": threads,
     }
-
-
-@torch.no_grad()
-def onnx_matches(
-    sampler: nn.Module, cfg: ModelConfig, path: str | os.PathLike, atol: float = 1e-4
-) -> float:
-    """Max |torch - onnxruntime| on the export inputs (raises above ``atol``)."""
-    import onnxruntime as ort
-
-    flat = FlatSampler(sampler).eval()
-    args = flat.example_inputs(cfg)
-    ref = flat(*args).numpy()
-    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    feeds = {i.name: a.numpy() for i, a in zip(sess.get_inputs(), args)}
-    err = float(np.abs(sess.run(None, feeds)[0] - ref).max())
-    if err > atol:
-        raise AssertionError(f"{path}: ONNX Runtime differs from torch by {err:.3g} > {atol}")
-    return err
 
 
 def machine_info() -> dict[str, Any]:

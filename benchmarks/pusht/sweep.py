@@ -337,7 +337,7 @@ class Sweep:
             sampler, _ = self.sampler(timed)
             t0 = time.time()
             onnx = self.run_dir / "onnx" / f"{timed.name}-nfe{timed.nfe}.onnx"
-            how = export_sampler(sampler, mcfg, onnx)
+            how = export_sampler(sampler, onnx)
             export_s = time.time() - t0
             row = {
                 **ort_latency_ms(onnx, mcfg, repeats=self.cfg.latency_repeats),

@@ -42,4 +42,3 @@ __all__ = [
     "onnx_spec",
     "ort_session",
 ]
-
