@@ -174,3 +174,17 @@ def test_smoke_sweep_end_to_end(tmp_path):
     before = {p: p.stat().st_mtime for p in (run / "cells").glob("*.json")}
     main(["--smoke", "--run", str(run), "--no-latency"])
     assert {p: p.stat().st_mtime for p in (run / "cells").glob("*.json")} == before
+
+
+def test_parallel_workers_keep_each_others_provenance(tmp_path):
+    from benchmarks.pusht.sweep import record_invocation
+
+    path = tmp_path / "provenance.json"
+    a = {"command": "a", "started_at": "2026-01-01T00:00:00", "finished_at": None, "pid": 1}
+    b = {"command": "b", "started_at": "2026-01-01T00:00:05", "finished_at": None, "pid": 2}
+    record_invocation(path, a)
+    record_invocation(path, b)  # a second worker starts while the first runs
+    record_invocation(path, {**a, "finished_at": "2026-01-01T01:00:00"})
+    prov = record_invocation(path, {**b, "finished_at": "2026-01-01T01:00:09"})
+    assert [r["command"] for r in prov["invocations"]] == ["a", "b"]
+    assert all(r["finished_at"] for r in json.loads(path.read_text())["invocations"])

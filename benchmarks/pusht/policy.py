@@ -35,14 +35,15 @@ from .obs import ACTION_DIM, OBS_DIM
 @dataclass(frozen=True)
 class ModelConfig:
     """DP-T low-dim (Diffusion Policy's ``train_diffusion_transformer_lowdim_pusht``), except
-    the width: ``n_emb = 128`` (paper / upstream: 256) so the teacher trains on 2 CPU cores
-    within an hour. Everything else is upstream's: 8 layers, 4 heads, causal attention, MLP
+    the width: ``n_emb = 64`` (paper / upstream: 256). On one CPU thread a 64-wide step costs
+    about a third of a 128-wide one, so an hour of training sees three times the samples, which
+    reached a lower validation loss at equal wall time (see ``benchmarks/pusht/README.md``). Everything else is upstream's: 8 layers, 4 heads, causal attention, MLP
     condition encoder, dropout 0 / 0.01, DDPM epsilon, 100 steps, squaredcos_cap_v2, x0 clipped
     to [-1, 1]."""
 
     n_layer: int = 8
     n_head: int = 4
-    n_emb: int = 128
+    n_emb: int = 64
     horizon: int = 16
     n_obs_steps: int = 2
     n_action_steps: int = 8

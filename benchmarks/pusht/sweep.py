@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import re
 import shlex
 import sys
@@ -169,7 +170,7 @@ class SweepConfig:
 
 def full_config(budget: float = 1.0) -> SweepConfig:
     """The documented full run (``--budget`` scales the per-cell training steps)."""
-    return SweepConfig(ModelConfig(), TrainConfig(eval_every=1000), 60.0, Budget().scaled(budget))
+    return SweepConfig(ModelConfig(), TrainConfig(eval_every=4000), 60.0, Budget().scaled(budget))
 
 
 def smoke_config() -> SweepConfig:
@@ -373,11 +374,17 @@ class Sweep:
     ) -> None:
         """Every stage; the table is rewritten after each cell, so it fills in as the run goes."""
         # Every invocation is recorded, so a resumed run lists all the commands that made it.
+        # Workers on disjoint ``--only`` sets may share a run folder: each re-reads the file
+        # before it writes, so none drops another's entry.
         prov_path = self.run_dir / "provenance.json"
-        prov = json.loads(prov_path.read_text()) if prov_path.is_file() else {"invocations": []}
-        this = {"command": command, "started_at": _now(), "finished_at": None, "only": only}
-        prov["invocations"].append(this)
-        write_json(prov_path, prov)
+        this = {
+            "command": command,
+            "started_at": _now(),
+            "finished_at": None,
+            "only": only,
+            "pid": os.getpid(),
+        }
+        prov = record_invocation(prov_path, this)
 
         def publish() -> None:
             if results_dir is not None:
@@ -398,7 +405,7 @@ class Sweep:
         if latency:
             self.latency()
         this["finished_at"] = _now()
-        write_json(prov_path, prov)
+        prov = record_invocation(prov_path, this)
         publish()
 
     def strip(self) -> None:
@@ -421,6 +428,17 @@ class Sweep:
             pol = ChunkPolicy(sampler, normalizer, mcfg.n_obs_steps, mcfg.n_action_steps, 0)
             r = run_policy(pol, states, record=0, progress=False)
             save_strip(r.frames, png)
+
+
+def record_invocation(path: Path, entry: dict[str, Any]) -> dict[str, Any]:
+    """Add or update ``entry`` (matched on ``pid`` + ``started_at``) in the provenance file at
+    ``path``, re-read just before the atomic write; returns the file's new content."""
+    prov = json.loads(path.read_text()) if path.is_file() else {"invocations": []}
+    key = (entry.get("pid"), entry["started_at"])
+    runs = [r for r in prov["invocations"] if (r.get("pid"), r.get("started_at")) != key]
+    prov["invocations"] = sorted([*runs, dict(entry)], key=lambda r: r["started_at"])
+    write_json(path, prov)
+    return prov
 
 
 def check_same_config(run_dir: Path, cfg: SweepConfig) -> None:

@@ -4,8 +4,8 @@ Recipe (Diffusion Policy's ``train_diffusion_transformer_lowdim_pusht_workspace`
 DDPM epsilon loss, 100 steps, squaredcos_cap_v2; AdamW (betas 0.9/0.95, weight decay 0.1 on
 matrices) with linear warmup + cosine decay; EMA with power-0.75 warmup (max 0.9999) whose
 weights are the ones evaluated; horizon 16, 2 observation steps, 8 action steps; windows padded
-as upstream; 2 % validation episodes. CPU deviations, on purpose: width 128 (upstream 256), a few
-thousand steps at batch 64 and lr 3e-4 (upstream: 1e-4 at batch 256 for 8000 epochs), all 200
+as upstream; 2 % validation episodes. CPU deviations, on purpose: width 64 (upstream 256), 16000
+steps at batch 64 and lr 1e-3 (upstream: 1e-4 at batch 256 for 8000 epochs), all 200
 training episodes (upstream caps the human set at 90).
 
 Files in ``--out``: ``config.json`` + ``model.safetensors`` (EMA weights + normaliser, what
@@ -14,7 +14,7 @@ for ``--resume``), ``log.jsonl``. Each is written atomically.
 
 Example:
     python -m benchmarks.pusht.train_teacher --out benchmarks/pusht/runs/full/teacher \\
-        --steps 9000 --eval-every 1000 --max-minutes 60
+        --eval-every 4000 --max-minutes 60
 """
 
 from __future__ import annotations
@@ -52,9 +52,9 @@ DEFAULT_DATA = Path(__file__).resolve().parents[3] / "shared/datasets/pusht/push
 class TrainConfig:
     """Optimisation settings of the teacher (see the module docstring for the deviations)."""
 
-    steps: int = 9000
+    steps: int = 16000
     batch_size: int = 64
-    lr: float = 3e-4
+    lr: float = 1e-3
     weight_decay: float = 0.1
     betas: tuple[float, float] = (0.9, 0.95)
     warmup_steps: int = 300
