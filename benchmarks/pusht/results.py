@@ -1,7 +1,8 @@
 """Write the Table-2-style results (markdown + JSON) and the Pareto plot from a sweep folder.
 
 Columns: Method, Depth, Params (M), NFE, GFLOPs, latency (ms; ONNX Runtime CPU, batch 1, all
-rows measured in one process), score ± std, success rate. ``score`` is the mean over eval
+rows measured in one process), score ± std, retention (score / the teacher's), success rate;
+then the issue's targets, checked against the measured rows (:func:`check_targets`). ``score`` is the mean over eval
 states of the per-episode max reward, averaged over seeds; ``±`` is the std over seeds when
 there are several, else over states (the JSON has both).
 
@@ -17,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from .measure import machine_info
-from .policy import write_json
+from .policy import atomic_write, write_json
 
 COLUMNS = (
     "Method",
@@ -27,7 +28,24 @@ COLUMNS = (
     "GFLOPs",
     "Latency (ms)",
     "Score ± std",
+    "Retention",
     "Success",
+)
+#: The issue's targets: (label, cell, minimum retention of the teacher's score).
+RETENTION_TARGETS = (
+    ("D4/4-8 x NFE 4 keeps >= 99 % of the teacher's score", "lightdp-4-8-cm4", 0.99),
+    ("D2/2-8 x NFE 4 keeps >= 97 % of the teacher's score", "lightdp-2-8-cm4", 0.97),
+)
+#: Selection ablations that should order learned >= SVD-only >= first-N.
+ORDER_TARGETS = (
+    (
+        "D4: learned gates >= SVD-only >= first-N",
+        ("lightdp-4-8-cm4", "svd-4-8-cm4", "first-4-8-cm4"),
+    ),
+    (
+        "D2: learned gates >= SVD-only >= first-N",
+        ("lightdp-2-8-cm4", "svd-2-8-cm4", "first-2-8-cm4"),
+    ),
 )
 
 
@@ -82,7 +100,61 @@ def collect(run_dir: Path) -> list[dict[str, Any]]:
                 "kept": (r.get("meta", {}).get("prune") or {}).get("kept"),
             }
         )
+    teacher = next((r for r in rows if r["cell"].startswith("teacher-ddpm")), None)
+    for r in rows:  # retention = score / the teacher's (as trained: DDPM, all steps)
+        r["retention"] = r["score"] / teacher["score"] if teacher and teacher["score"] else None
     return sorted(rows, key=lambda x: (x["group"] != "main", order.get(x["cell"], 99)))
+
+
+def check_targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The issue's targets against the measured rows: ``met`` is None while a cell is missing.
+
+    ``within_noise`` marks comparisons whose gap is smaller than the summed seed stds.
+
+    >>> rows = [{"cell": "lightdp-4-8-cm4", "retention": 0.995, "score": 0.5, "score_std": 0.01}]
+    >>> [t["met"] for t in check_targets(rows)]
+    [True, None, None, None]
+    """
+    by = {r["cell"]: r for r in rows}
+    out = []
+    for label, cell, minimum in RETENTION_TARGETS:
+        r = by.get(cell)
+        ret = r.get("retention") if r else None
+        out.append(
+            {
+                "target": label,
+                "measured": None if ret is None else f"{100 * ret:.1f} %",
+                "met": None if ret is None else bool(ret >= minimum),
+                "within_noise": None,
+            }
+        )
+    for label, cells in ORDER_TARGETS:
+        rs = [by.get(c) for c in cells]
+        if any(r is None for r in rs):
+            out.append({"target": label, "measured": None, "met": None, "within_noise": None})
+            continue
+        scores = [r["score"] for r in rs]
+        gaps = [(rs[i], rs[i + 1]) for i in range(len(rs) - 1)]
+        out.append(
+            {
+                "target": label,
+                "measured": " vs ".join(f"{v:.3f}" for v in scores),
+                "met": all(a["score"] >= b["score"] for a, b in gaps),
+                "within_noise": any(
+                    abs(a["score"] - b["score"]) < a["score_std"] + b["score_std"] for a, b in gaps
+                ),
+            }
+        )
+    return out
+
+
+def teacher_curve(log: Path) -> list[dict[str, Any]]:
+    """The teacher's checkpoint log (step, minutes, losses, quick-eval scores); [] if absent."""
+    if not Path(log).is_file():
+        return []
+    keep = ("step", "minutes", "loss", "val_loss_ema", "eval_mean_score", "eval_states")
+    rows = [json.loads(line) for line in Path(log).read_text().splitlines() if line.strip()]
+    return [{k: r[k] for k in keep if k in r} for r in rows if "val_loss_ema" in r]
 
 
 def _fmt(v: Any, spec: str) -> str:
@@ -119,13 +191,22 @@ def markdown(rows: list[dict[str, Any]], header: dict[str, Any], cap: int = 10) 
                         ("≈" if r["latency_extrapolated_from_nfe"] else "")
                         + _fmt(r["latency_ms"], ".2f"),
                         f"{r['score']:.3f} ± {r['score_std']:.3f}",
+                        _fmt(None if r["retention"] is None else 100 * r["retention"], ".1f")
+                        + ("" if r["retention"] is None else " %"),
                         f"{r['success_rate']:.2f}",
                     ]
                 )
                 + " |"
             )
+    lines += ["", "## Targets", "", "| Target | Measured | Met |", "|---|---|---|"]
+    for t in check_targets(rows):
+        met = {None: "not measured yet", True: "yes", False: "**no**"}[t["met"]]
+        if t["within_noise"]:
+            met += " (gap within seed noise)"
+        lines.append(f"| {t['target']} | {t['measured'] or '—'} | {met} |")
     lines += [
         "",
+        "Retention: score / the teacher's score (DP-T as trained: DDPM, all steps). "
         "± is the std over eval seeds (sampling noise) when there are several seeds, "
         "else over eval states. GFLOPs: whole sampler, batch 1, 2 FLOPs per "
         "multiply-add. Latency: whole sampler in ONNX Runtime (CPU, batch 1, 1 thread), "
@@ -155,6 +236,7 @@ def write_results(
     if provenance is None and prov_path.is_file():
         provenance = json.loads(prov_path.read_text())
     prov = dict(provenance or {})
+    curve = teacher_curve(run_dir / "teacher" / "log.jsonl")
     header = {
         "commands (UTC start / end)": "; ".join(
             f"`{c['command']}` ({c.get('started_at', '?')} / "
@@ -167,20 +249,32 @@ def write_results(
         "latency measured at": lat.get("measured_at", "not measured"),
         "teacher": f"{teacher.get('model', {})}; {teacher.get('step', '?')} steps, "
         f"{teacher.get('train_minutes', 0):.0f} min",
+        "teacher training curve (step: validation loss of the EMA weights (score on "
+        f"{(teacher.get('train') or {}).get('eval_states', '?')} test states, DDIM "
+        f"{(teacher.get('train') or {}).get('eval_nfe', '?')}))": "; ".join(
+            f"{c['step']}: {c['val_loss_ema']:.4f}"
+            + (f" ({c['eval_mean_score']:.3f})" if "eval_mean_score" in c else "")
+            for c in curve
+            if "eval_mean_score" in c or c is curve[-1]
+        )
+        or "—",
         "eval": (f"{rows[0]['n_states']} test states x seeds {rows[0]['seeds']}" if rows else "—"),
     }
     md = out_dir / "pusht_table2.md"
-    md.write_text(markdown(rows, header, (config or {}).get("latency_max_graph_nfe", 10)))
+    text = markdown(rows, header, (config or {}).get("latency_max_graph_nfe", 10))
+    atomic_write(md, lambda p: Path(p).write_text(text))
     js = out_dir / "pusht_table2.json"
     write_json(
         js,
         {
             "rows": rows,
+            "targets": check_targets(rows),
             "provenance": prov,
             "header": header,
             "config": config,
             "latency": lat,
             "teacher": teacher,
+            "teacher_curve": curve,
         },
     )
     paths = {"markdown": md, "json": js}
