@@ -145,6 +145,20 @@ def check_targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 ),
             }
         )
+    ode = by.get("teacher-ddim100")
+    if ode is not None and ode.get("retention") is not None:
+        # Consistency distillation follows the teacher's probability-flow ODE (DDIM), so the
+        # teacher sampled with that ODE is the level a distilled student is expected to reach.
+        out.append(
+            {
+                "target": "(diagnostic) the teacher's ODE (DDIM, all steps), which distillation "
+                "follows, vs. its DDPM sampler",
+                "measured": f"{100 * ode['retention']:.1f} %",
+                "met": None,
+                "within_noise": None,
+                "diagnostic": True,
+            }
+        )
     return out
 
 
@@ -201,6 +215,8 @@ def markdown(rows: list[dict[str, Any]], header: dict[str, Any], cap: int = 10) 
     lines += ["", "## Targets", "", "| Target | Measured | Met |", "|---|---|---|"]
     for t in check_targets(rows):
         met = {None: "not measured yet", True: "yes", False: "**no**"}[t["met"]]
+        if t.get("diagnostic"):
+            met = "(reference, not a target)"
         if t["within_noise"]:
             met += " (gap within seed noise)"
         lines.append(f"| {t['target']} | {t['measured'] or '—'} | {met} |")
