@@ -145,6 +145,22 @@ def check_targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 ),
             }
         )
+    # Pruning alone, compared at the same sampler (DDIM 4), separates what depth pruning keeps
+    # from what distillation and the ODE reading of the teacher cost.
+    ddim4 = by.get("teacher-ddim4")
+    for depth, cell in (("D4/4-8", "gates-4-8-ddim4"), ("D2/2-8", "gates-2-8-ddim4")):
+        r = by.get(cell)
+        if r is not None and ddim4 is not None and ddim4["score"]:
+            out.append(
+                {
+                    "target": f"(diagnostic) {depth} pruned, not distilled, vs. the teacher, "
+                    "both sampled with DDIM 4",
+                    "measured": f"{100 * r['score'] / ddim4['score']:.1f} %",
+                    "met": None,
+                    "within_noise": None,
+                    "diagnostic": True,
+                }
+            )
     ode = by.get("teacher-ddim100")
     if ode is not None and ode.get("retention") is not None:
         # Consistency distillation follows the teacher's probability-flow ODE (DDIM), so the
