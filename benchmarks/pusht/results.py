@@ -191,7 +191,7 @@ def _fmt(v: Any, spec: str) -> str:
     return "—" if v is None else format(v, spec)
 
 
-def markdown(rows: list[dict[str, Any]], header: dict[str, Any], cap: int = 10) -> str:
+def markdown(rows: list[dict[str, Any]], header: dict[str, Any], cap: int = 4) -> str:
     """The table as markdown, main rows then ablations, with the provenance above it."""
     lines = ["# Push-T (low-dim keypoints): LightDP compression of DP-T on CPU", ""]
     for k, v in header.items():
@@ -256,7 +256,8 @@ def write_results(
     config: dict[str, Any] | None = None,
     provenance: dict[str, Any] | None = None,
 ) -> dict[str, Path]:
-    """``pusht_table2.md`` / ``.json`` and ``pusht_pareto.png`` into ``out_dir``."""
+    """``pusht_table2.md`` / ``.json``, ``pusht_pareto.png`` and the rollout strips
+    (``strips/*.png``, first test state) into ``out_dir``."""
     run_dir, out_dir = Path(run_dir), Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     rows = collect(run_dir)
@@ -293,7 +294,7 @@ def write_results(
         "eval": (f"{rows[0]['n_states']} test states x seeds {rows[0]['seeds']}" if rows else "—"),
     }
     md = out_dir / "pusht_table2.md"
-    text = markdown(rows, header, (config or {}).get("latency_max_graph_nfe", 10))
+    text = markdown(rows, header, (config or {}).get("latency_max_graph_nfe", 4))
     atomic_write(md, lambda p: Path(p).write_text(text))
     js = out_dir / "pusht_table2.json"
     write_json(
@@ -310,6 +311,11 @@ def write_results(
         },
     )
     paths = {"markdown": md, "json": js}
+    for png in sorted((run_dir / "strips").glob("*.png")):  # rollout strips, for a look
+        dest = out_dir / "strips" / png.name
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write(dest, lambda p, src=png: Path(p).write_bytes(src.read_bytes()))
+        paths[f"strip {png.stem}"] = dest
     try:
         from .plot import pareto_plot
 

@@ -160,9 +160,10 @@ class SweepConfig:
     ablation: tuple[str, ...] = ABLATION_SCHEMES
     skip: tuple[str, ...] = ()
     teacher_nfe: int = 100
-    #: samplers with more steps are timed as this many steps, scaled linearly (an unrolled
-    #: 100-step graph takes many CPU-minutes and GBs to export / load); 0: never.
-    latency_max_graph_nfe: int = 10
+    #: samplers with more steps are timed as this many steps, scaled linearly: the unrolled
+    #: graph grows with the steps (an 8-layer 10-step DDPM graph took over 6 CPU-minutes to
+    #: export here, the 4-step one 80 s); 0: never.
+    latency_max_graph_nfe: int = 4
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -441,6 +442,11 @@ def record_invocation(path: Path, entry: dict[str, Any]) -> dict[str, Any]:
     return prov
 
 
+#: settings that only shape the latency stage, which re-measures every row in one process
+#: anyway, so a folder may be resumed with other values.
+LATENCY_ONLY = ("latency_repeats", "latency_max_graph_nfe")
+
+
 def check_same_config(run_dir: Path, cfg: SweepConfig) -> None:
     """Refuse to resume a run folder made with other settings (its cached cells would mix)."""
     path = Path(run_dir) / "sweep_config.json"
@@ -449,7 +455,7 @@ def check_same_config(run_dir: Path, cfg: SweepConfig) -> None:
     old = json.loads(path.read_text())
     new = json.loads(json.dumps(cfg.to_dict()))  # tuples -> lists, as stored
     differ = sorted(
-        k for k in new.keys() | old.keys() if k != "latency_repeats" and old.get(k) != new.get(k)
+        k for k in new.keys() | old.keys() if k not in LATENCY_ONLY and old.get(k) != new.get(k)
     )
     if differ:
         raise ValueError(
@@ -482,6 +488,12 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--only", default=None, help="regex over cell names")
     p.add_argument("--no-latency", action="store_true")
     p.add_argument(
+        "--latency-graph-nfe",
+        type=int,
+        default=None,
+        help="time samplers with more steps as a graph of this many steps, scaled (default 4)",
+    )
+    p.add_argument(
         "--results",
         type=Path,
         default=None,
@@ -499,6 +511,10 @@ def main(argv: list[str] | None = None) -> None:
         cfg = dataclasses.replace(cfg, n_states=a.states)
     if a.seeds is not None:
         cfg = dataclasses.replace(cfg, seeds=tuple(a.seeds))
+    if a.latency_graph_nfe is not None:
+        if a.latency_graph_nfe < 1:
+            p.error(f"--latency-graph-nfe: expected an int >= 1, got {a.latency_graph_nfe}")
+        cfg = dataclasses.replace(cfg, latency_max_graph_nfe=a.latency_graph_nfe)
     run_dir = a.run or HERE / "runs" / ("smoke" if a.smoke else "full")
     results = a.results or (run_dir / "results" if a.smoke else HERE / "results")
     check_same_config(run_dir, cfg)
