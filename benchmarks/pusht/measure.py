@@ -59,6 +59,10 @@ def gflops(sampler: nn.Module, cfg: ModelConfig) -> float:
     return per_call.flops * sampler.network_calls / 1e9
 
 
+#: max |ONNX Runtime - torch| accepted for an exported sampler, in normalised action units.
+PARITY_TOL = 1e-3
+
+
 def export_sampler(sampler: nn.Module, path: str | os.PathLike) -> dict[str, Any]:
     """The whole sampler as one parity-checked ONNX graph at ``path``
     (``policyprune.deploy.export``; reused when present). Returns how it was made."""
@@ -71,7 +75,10 @@ def export_sampler(sampler: nn.Module, path: str | os.PathLike) -> dict[str, Any
     if path.exists() and sidecar.exists():
         return json.loads(sidecar.read_text())
     path.parent.mkdir(parents=True, exist_ok=True)
-    result = export(sampler, path, "onnx")
+    # An epsilon teacher's first DDIM/DDPM step divides by sqrt(alpha_bar) ~ 5e-4, so float
+    # rounding differences between torch and ONNX Runtime (~1e-7) reach ~2e-4 in the actions of
+    # an unconverged model; 1e-3 in [-1, 1] action units is 0.26 px of the 512-px workspace.
+    result = export(sampler, path, "onnx", tol=PARITY_TOL)
     info = {
         "path": str(path),
         "exporter": "policyprune.deploy",

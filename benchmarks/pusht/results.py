@@ -134,15 +134,22 @@ def check_targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             out.append({"target": label, "measured": None, "met": None, "within_noise": None})
             continue
         scores = [r["score"] for r in rs]
-        gaps = [(rs[i], rs[i + 1]) for i in range(len(rs) - 1)]
+        broken = [(a, b) for a, b in zip(rs, rs[1:]) if a["score"] < b["score"]]
         out.append(
             {
                 "target": label,
                 "measured": " vs ".join(f"{v:.3f}" for v in scores),
-                "met": all(a["score"] >= b["score"] for a, b in gaps),
-                "within_noise": any(
-                    abs(a["score"] - b["score"]) < a["score_std"] + b["score_std"] for a, b in gaps
+                "met": not broken,
+                # True only when every broken pair's gap is below the summed seed stds
+                "within_noise": bool(broken)
+                and all(
+                    b["score"] - a["score"] < a["score_std"] + b["score_std"] for a, b in broken
                 ),
+                "broken": [
+                    f"{a['method']} < {b['method']} by {b['score'] - a['score']:.3f} "
+                    f"(seed stds {a['score_std']:.3f} + {b['score_std']:.3f})"
+                    for a, b in broken
+                ],
             }
         )
     # Pruning alone, compared at the same sampler (DDIM 4), separates what depth pruning keeps
@@ -233,8 +240,9 @@ def markdown(rows: list[dict[str, Any]], header: dict[str, Any], cap: int = 4) -
         met = {None: "not measured yet", True: "yes", False: "**no**"}[t["met"]]
         if t.get("diagnostic"):
             met = "(reference, not a target)"
-        if t["within_noise"]:
-            met += " (gap within seed noise)"
+        if t.get("broken"):
+            met += ": " + "; ".join(t["broken"])
+            met += " (within seed noise)" if t["within_noise"] else " (beyond seed noise)"
         lines.append(f"| {t['target']} | {t['measured'] or '—'} | {met} |")
     lines += [
         "",
