@@ -90,6 +90,9 @@ def test_teacher_samplers_export_with_parity(tmp_path, sampler_cls):
     sampler = sampler_cls(m, pp.get_adapter(m), schedule, nfe=3)
     result = export(sampler, tmp_path / "teacher.onnx", parity_draws=2)
     assert result.parity.passed and result.parity.max_abs_err <= 1e-4
+    # the exporter's per-node debug metadata (stack traces) is stripped from the file
+    model = onnx.load(str(tmp_path / "teacher.onnx"))
+    assert not any(len(n.metadata_props) for n in model.graph.node)
 
 
 @pytest.mark.slow

@@ -134,6 +134,7 @@ def export_onnx(
     optimize: bool = True,
     opset: int | None = None,
     check: bool = True,
+    strip_metadata: bool = True,
 ) -> OnnxSpec:
     """Export ``graph`` to one ONNX file at ``path`` (atomically) and return its spec.
 
@@ -144,6 +145,8 @@ def export_onnx(
         optimize: run the exporter's graph optimizer (constant folding; ~30% faster in ORT).
         opset: ONNX opset (the exporter's default when None).
         check: run ``onnx.checker`` on the result.
+        strip_metadata: drop the exporter's per-node debug metadata (stack traces, FX node
+            names): about 70 % of the file of a small unrolled sampler, unused at run time.
 
     >>> # spec = export_onnx(SamplerGraph(sampler), "sampler.onnx"); spec.ops["MatMul"]
     """
@@ -170,6 +173,10 @@ def export_onnx(
                     verbose=False,
                 )
                 program.save(str(tmp), external_data=False)
+            if strip_metadata:
+                model = onnx.load(str(tmp))
+                strip_node_metadata(model)
+                onnx.save(model, str(tmp))
         except Exception as err:
             raise ExportError(
                 f"ONNX export of {type(graph).__name__}({', '.join(graph.input_names)}) "
@@ -181,6 +188,36 @@ def export_onnx(
         if check:
             onnx.checker.check_model(str(tmp), full_check=False)
     return onnx_spec(path)
+
+
+def strip_node_metadata(model: Any) -> int:
+    """Clear ``metadata_props`` of every node (graph, subgraphs, local functions) in place;
+    returns how many nodes had some.
+
+    >>> import onnx
+    >>> m = onnx.helper.make_model(
+    ...     onnx.helper.make_graph([onnx.helper.make_node("Relu", ["x"], ["y"])], "g", [], []))
+    >>> _ = m.graph.node[0].metadata_props.add(key="pkg.torch.onnx.stack_trace", value="...")
+    >>> strip_node_metadata(m), len(m.graph.node[0].metadata_props)
+    (1, 0)
+    """
+    import onnx
+
+    def nodes(graph: Any) -> Any:
+        for node in graph.node:
+            yield node
+            for attr in node.attribute:  # If / Loop / Scan bodies
+                if attr.type == onnx.AttributeProto.GRAPH:
+                    yield from nodes(attr.g)
+                for sub in attr.graphs:
+                    yield from nodes(sub)
+
+    stripped = 0
+    for node in [*nodes(model.graph), *(n for f in model.functions for n in f.node)]:
+        if len(node.metadata_props):
+            stripped += 1
+            del node.metadata_props[:]
+    return stripped
 
 
 def _dtype_name(elem_type: int) -> str:
