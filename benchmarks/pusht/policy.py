@@ -35,9 +35,8 @@ from .obs import ACTION_DIM, OBS_DIM
 @dataclass(frozen=True)
 class ModelConfig:
     """DP-T low-dim (Diffusion Policy's ``train_diffusion_transformer_lowdim_pusht``), except
-    the width: ``n_emb = 64`` (paper / upstream: 256). On one CPU thread a 64-wide step costs
-    about a third of a 128-wide one, so an hour of training sees three times the samples, which
-    reached a lower validation loss at equal wall time (see ``benchmarks/pusht/README.md``). Everything else is upstream's: 8 layers, 4 heads, causal attention, MLP
+    the width: ``n_emb = 64`` (paper / upstream: 256). Training is compute-bound on a CPU, so
+    the narrower model sees more samples per hour (see ``benchmarks/pusht/README.md``). Everything else is upstream's: 8 layers, 4 heads, causal attention, MLP
     condition encoder, dropout 0 / 0.01, DDPM epsilon, 100 steps, squaredcos_cap_v2, x0 clipped
     to [-1, 1]."""
 
