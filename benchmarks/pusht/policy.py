@@ -26,6 +26,7 @@ import torch
 from torch import nn
 
 from policyprune.adapters.dpt import TransformerForDiffusion
+from policyprune.atomic import atomic_path
 from policyprune.data import MinMaxNormalizer
 from policyprune.schedules import DiscreteSchedule
 
@@ -124,15 +125,12 @@ def ema_update(ema: nn.Module, model: nn.Module, decay: float) -> None:
 
 # ---- files -------------------------------------------------------------------------------------
 def atomic_write(path: Path, write: Callable[[str], Any]) -> None:
-    """Write via a temp file in the same folder + ``os.replace`` (never a half-written file)."""
+    """``write(tmp)`` then move it onto ``path`` (:func:`policyprune.atomic.atomic_path`),
+    creating the folder first: never a half-written file."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
+    with atomic_path(path) as tmp:
         write(str(tmp))
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def write_json(path: Path, data: Any) -> None:
