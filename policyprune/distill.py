@@ -66,6 +66,7 @@ from torch import Tensor, nn
 
 from .adapter import Adapter, Conditioning, check_denoiser_output, get_adapter
 from .atomic import atomic_path
+from .progress import step_bar
 from .sampling import ConsistencySampler, check_kinds
 from .schedules import Schedule
 from .solvers import STOCHASTIC, default_skip, get_solver, guided
@@ -702,23 +703,7 @@ def distill(
     show = progress and _rank() == 0
     bar_ctx: Any = contextlib.nullcontext()
     if show:
-        from rich.progress import (
-            BarColumn,
-            MofNCompleteColumn,
-            Progress,
-            TextColumn,
-            TimeElapsedColumn,
-            TimeRemainingColumn,
-        )
-
-        bar_ctx = Progress(
-            TextColumn("[bold]distill"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn("loss {task.fields[loss]:.4g}  ema {task.fields[ema]:.4f}"),
-            TimeElapsedColumn(),
-            TimeRemainingColumn(),
-        )
+        bar_ctx = step_bar("loss {task.fields[loss]:.4g}  ema {task.fields[ema]:.4f}")
     it = _batches_forever(batches)
     with bar_ctx as bar:
         task = bar.add_task("distill", total=steps, loss=float("nan"), ema=0.0) if show else None

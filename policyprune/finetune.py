@@ -29,6 +29,7 @@ from torch import Tensor, nn
 
 from .adapter import Adapter
 from .gates import PruneConfig, insert_gates
+from .progress import step_bar
 from .prune import PruneResult, finalize
 
 LossFn = Callable[[nn.Module, Any], Tensor]
@@ -45,19 +46,6 @@ class PruneRun:
     finetune_losses: list[float] = field(default_factory=list)
 
 
-def _progress(enabled: bool):
-    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-
-    return Progress(
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        TextColumn("{task.completed}/{task.total}"),
-        TextColumn("loss {task.fields[loss]:.4f}"),
-        TimeRemainingColumn(),
-        disable=not enabled,
-    )
-
-
 def _train(
     model: nn.Module,
     loss_fn: LossFn,
@@ -71,7 +59,7 @@ def _train(
 ) -> list[float]:
     losses: list[float] = []
     model.train()
-    with _progress(progress) as bar:
+    with step_bar(enabled=progress) as bar:
         task = bar.add_task(label, total=steps, loss=float("nan"))
         for step in range(steps):
             if on_step is not None:

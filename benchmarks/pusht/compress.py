@@ -36,6 +36,7 @@ from torch import nn
 
 import policyprune as pp
 from policyprune.distill import ConsistencyDistiller, DistillConfig, distill
+from policyprune.progress import step_bar
 from policyprune.sampling import ConsistencySampler, DDIMSampler, DDPMSampler
 
 from .policy import ModelConfig, ema_decay, ema_update, write_json
@@ -82,27 +83,6 @@ class Batches:
             yield self.data.batch(perm[i * self.batch_size : (i + 1) * self.batch_size])
 
 
-def _bar(label: str, total: int, show: bool) -> Any:
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
-    return Progress(
-        TextColumn(f"[bold]{label}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("loss {task.fields[loss]:.4f}"),
-        TimeElapsedColumn(),
-        TimeRemainingColumn(),
-        disable=not show,
-    )
-
-
 def train_denoiser(
     model: nn.Module,
     data: Data,
@@ -127,7 +107,7 @@ def train_denoiser(
     opt = torch.optim.AdamW(params, lr=lr, betas=(0.9, 0.95), weight_decay=1e-3)
     ema = copy.deepcopy(model).eval().requires_grad_(False) if use_ema and gates is None else None
     it = iter(_forever(Batches(data, batch_size, seed)))
-    with _bar(label, steps, progress) as bar:
+    with step_bar(enabled=progress) as bar:
         task = bar.add_task(label, total=steps, loss=float("nan"))
         for step in range(steps):
             if gates is not None:

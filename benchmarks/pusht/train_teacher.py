@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from policyprune.data import MinMaxNormalizer, SequenceSampler, episode_split
+from policyprune.progress import step_bar
 
 from .obs import load_lowdim
 from .policy import (
@@ -264,7 +265,7 @@ def train(
 
     if max_minutes is not None and minutes() >= max_minutes:
         return json.loads((out / "config.json").read_text())  # time budget already spent
-    bar = _progress(progress)
+    bar = step_bar("loss {task.fields[loss]:.4f} val(ema) {task.fields[val]:.4f}", enabled=progress)
     task = bar.add_task("teacher", total=cfg.steps, completed=step, loss=float("nan"), val=val_loss)
     with bar:
         while step < cfg.steps:
@@ -325,27 +326,6 @@ def _val_loss(model: torch.nn.Module, schedule: Any, data: Data, seed: int, n: i
     idx = rng.integers(0, len(data.val), min(n, len(data.val)))
     gen = torch.Generator().manual_seed(seed)
     return float(diffusion_loss(model.eval(), schedule, data.batch(idx, "val"), gen))
-
-
-def _progress(show: bool) -> Any:
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
-    return Progress(
-        TextColumn("[bold]teacher"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("loss {task.fields[loss]:.4f} val(ema) {task.fields[val]:.4f}"),
-        TimeElapsedColumn(),
-        TimeRemainingColumn(),
-        disable=not show,
-    )
 
 
 def main(argv: list[str] | None = None) -> None:
