@@ -159,30 +159,34 @@ def check_targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         r = by.get(cell)
         if r is not None and ddim4 is not None and ddim4["score"]:
             out.append(
-                {
-                    "target": f"(diagnostic) {depth} pruned, not distilled, vs. the teacher, "
-                    "both sampled with DDIM 4",
-                    "measured": f"{100 * r['score'] / ddim4['score']:.1f} %",
-                    "met": None,
-                    "within_noise": None,
-                    "diagnostic": True,
-                }
+                _reference(
+                    f"{depth} pruned, not distilled, vs. the teacher, both sampled with DDIM 4",
+                    r["score"] / ddim4["score"],
+                )
             )
     ode = by.get("teacher-ddim100")
     if ode is not None and ode.get("retention") is not None:
         # Consistency distillation follows the teacher's probability-flow ODE (DDIM), so the
         # teacher sampled with that ODE is the level a distilled student is expected to reach.
         out.append(
-            {
-                "target": "(diagnostic) the teacher's ODE (DDIM, all steps), which distillation "
-                "follows, vs. its DDPM sampler",
-                "measured": f"{100 * ode['retention']:.1f} %",
-                "met": None,
-                "within_noise": None,
-                "diagnostic": True,
-            }
+            _reference(
+                "the teacher's ODE (DDIM, all steps), which distillation follows, vs. its DDPM "
+                "sampler",
+                ode["retention"],
+            )
         )
     return out
+
+
+def _reference(label: str, ratio: float) -> dict[str, Any]:
+    """A reference row of the targets table: a measured ratio, not a target."""
+    return {
+        "target": f"(diagnostic) {label}",
+        "measured": f"{100 * ratio:.1f} %",
+        "met": None,
+        "within_noise": None,
+        "diagnostic": True,
+    }
 
 
 def teacher_curve(log: Path) -> list[dict[str, Any]]:
