@@ -10,15 +10,22 @@ distiller.update_target()``):
    (the clean action) the boundary makes it ``x̂_0`` itself;
 4. loss ``d(f_student(x_{n+k}, n + k), target)``, L2 or pseudo-Huber.
 
+Optional x0 warm-up (``warmup_steps=W``): the first ``W`` optimizer steps train ``f`` to denoise
+instead, ``||f_student(x_n, n) - x0||^2`` at noisy grid positions ``n``, and the EMA target copies
+the student (decay 0); consistency distillation then starts from ``f ~ E[x0 | x_n]``. This is
+for the usual case of a student initialised from an **epsilon** teacher, whose raw output is not
+yet an x0 prediction (see ``F`` below): without it, the early targets are that mismatched
+output and the boundary's information has to climb the grid one interval at a time.
+
 The consistency function is ``f(x, n) = c_skip(n) x + c_out(n) F(x, t_model(n))`` with LCM's
 boundary scalings ``c_skip = sd^2 / (tau^2 + sd^2)``, ``c_out = tau / sqrt(tau^2 + sd^2)`` at the
 scaled time ``tau = time_scale * u(n)`` (``c_skip = 1``, ``c_out = 0`` exactly at ``n = 0``):
 
 * ``F`` is the student's raw output, read as an **x0 prediction** (the paper distils the x0
   prediction). A DP-T student initialised from an epsilon teacher therefore relearns its output
-  head; in exchange no ``1 / sqrt(alpha_bar)`` amplification is applied at the noisiest
-  timestep (``alpha_bar ~ 2e-7`` for DP-T's cosine schedule). ``F`` gets the same time input as
-  the teacher (the DDPM timestep / the EDM sigma).
+  head (``warmup_steps`` does that first); in exchange no ``1 / sqrt(alpha_bar)`` amplification
+  is applied at the noisiest timestep (``alpha_bar ~ 2e-7`` for DP-T's cosine schedule). ``F``
+  gets the same time input as the teacher (the DDPM timestep / the EDM sigma).
 * discrete schedules: ``u(n) = n``, the number of DDPM steps from clean data (timestep + 1), and
   ``time_scale = 10`` as LCM; EDM: ``u(n) = sigma_n``, ``time_scale = 10`` too, so that ``c_out``
   is ~1 above sigma ~0.3 and an x0-predicting EDM wrapper starts close to ``f``.
@@ -27,8 +34,8 @@ EMA target: a deep copy of the (unwrapped) student made at construction, ``requi
 eval mode. ``update_target()`` does ``target = mu * target + (1 - mu) * student`` with
 ``mu = ema_start + (ema_end - ema_start) * p`` (``ema_schedule="linear"``, default) or
 ``ema_end - (ema_end - ema_start) * (1 + cos(pi p)) / 2`` (``"cosine"``), where ``p`` is
-:attr:`ConsistencyDistiller.progress` (set it, or give ``total_steps`` to count it). Paper:
-0.95 -> 0.999.
+:attr:`ConsistencyDistiller.progress` (set it, or give ``total_steps`` to count it; warm-up steps
+do not count). Paper: 0.95 -> 0.999.
 
 Randomness (grid indices and noise) comes from a generator re-seeded on every ``loss`` call from
 ``(seed, rank, call count)``: resuming from :meth:`~ConsistencyDistiller.save` is bit-identical
@@ -103,7 +110,9 @@ class DistillConfig:
         time_scale: boundary scalings' time scale; ``None``: 10 (LCM).
         ema_start, ema_end: EMA decay at progress 0 and 1 (paper: 0.95 -> 0.999).
         ema_schedule: ``"linear"`` or ``"cosine"`` ramp between them.
-        total_steps: optimizer steps of the run; progress = steps / total_steps when set.
+        total_steps: optimizer steps of the run, warm-up included; progress =
+            (steps - warmup_steps) / (total_steps - warmup_steps) when set.
+        warmup_steps: x0 warm-up steps before distillation (module docstring); 0: none.
         guidance_scale: classifier-free guidance weight ``w`` of the teacher, or ``None``.
         seed: seed of the grid-index / noise draws.
 
@@ -125,6 +134,7 @@ class DistillConfig:
     ema_end: float = 0.999
     ema_schedule: str = "linear"
     total_steps: int | None = None
+    warmup_steps: int = 0
     guidance_scale: float | None = None
     seed: int = 0
 
@@ -162,6 +172,13 @@ class DistillConfig:
             _is_int(self.total_steps) and self.total_steps >= 1
         ):
             raise _bad("total_steps", "None or an int >= 1", self.total_steps)
+        if not (_is_int(self.warmup_steps) and self.warmup_steps >= 0):
+            raise _bad("warmup_steps", "an int >= 0", self.warmup_steps)
+        if self.total_steps is not None and self.warmup_steps >= self.total_steps:
+            raise ValueError(
+                f"`warmup_steps={self.warmup_steps}`: expected < total_steps={self.total_steps} "
+                f"(some steps must distil), got {self.warmup_steps}"
+            )
         if self.guidance_scale is not None and not _is_real(self.guidance_scale):
             raise _bad("guidance_scale", "None or a finite float", self.guidance_scale)
         if not (_is_int(self.seed) and self.seed >= 0):
@@ -357,12 +374,19 @@ class ConsistencyDistiller:
         return unwrap(self.student)
 
     @property
+    def in_warmup(self) -> bool:
+        """Whether the next :meth:`loss` is an x0 warm-up loss (``step < warmup_steps``)."""
+        return self.step < self.config.warmup_steps
+
+    @property
     def progress(self) -> float:
-        """Training progress in [0, 1]: the value set, else ``step / total_steps``, else 0."""
+        """Distillation progress in [0, 1]: the value set, else the distillation steps done over
+        those planned (``total_steps`` minus the warm-up), else 0."""
         if self._progress is not None:
             return self._progress
         if self.config.total_steps:
-            return min(self.step / self.config.total_steps, 1.0)
+            w = self.config.warmup_steps
+            return min(max(self.step - w, 0) / (self.config.total_steps - w), 1.0)
         return 0.0
 
     @progress.setter
@@ -373,8 +397,8 @@ class ConsistencyDistiller:
 
     @property
     def ema_decay(self) -> float:
-        """The EMA decay the next :meth:`update_target` uses."""
-        return self.config.ema_decay(self.progress)
+        """The EMA decay the next :meth:`update_target` uses (0 during the warm-up: a copy)."""
+        return 0.0 if self.in_warmup else self.config.ema_decay(self.progress)
 
     # ---- the consistency function ------------------------------------------------------------
     def _time(self, n: Tensor, like: Tensor) -> Tensor:
@@ -435,7 +459,35 @@ class ConsistencyDistiller:
 
     # ---- the loss ----------------------------------------------------------------------------
     def loss(self, batch: Mapping[str, Any]) -> Tensor:
-        """Consistency-distillation loss of one batch ``{"action": (B, ...), "cond": {...}}``."""
+        """Consistency-distillation loss of one batch ``{"action": (B, ...), "cond": {...}}``
+        (during the warm-up, :meth:`warmup_loss` instead)."""
+        if self.in_warmup:
+            return self.warmup_loss(batch)
+        x0, cond, n, n_up, x_up = self._draw(batch)
+        pred = self.consistency(self.student, x_up, n_up, cond, "student")  # (B, ...)
+        with torch.no_grad():
+            with _eval_mode(self.teacher):
+                x_hat = self.solver.step(
+                    self._teacher_denoiser(cond), self.schedule, x_up, n_up, n
+                )  # (B, ...)
+            self.target.eval()
+            target = self.consistency(self.target, x_hat, n, cond, "target")  # (B, ...)
+        return self.distance(pred, target)
+
+    def warmup_loss(self, batch: Mapping[str, Any]) -> Tensor:
+        """x0 warm-up loss: mean squared error of ``f_student(x_n, n)`` to the clean action.
+
+        ``n`` is a noisy grid position drawn as in :meth:`loss`, so ``f`` learns the posterior
+        mean ``E[x0 | x_n]`` exactly where distillation and sampling evaluate it.
+        """
+        x0, cond, _, n_up, x_up = self._draw(batch)
+        pred = self.consistency(self.student, x_up, n_up, cond, "student")  # (B, ...)
+        return (pred - x0).pow(2).mean()
+
+    def _draw(
+        self, batch: Mapping[str, Any]
+    ) -> tuple[Tensor, Conditioning, Tensor, Tensor, Tensor]:
+        """Checks ``batch``; draws interval ``n -> n + k`` and noise; returns the noisy sample."""
         if not isinstance(batch, Mapping) or "action" not in batch or "cond" not in batch:
             got = sorted(batch) if isinstance(batch, Mapping) else type(batch).__name__
             raise ValueError(f"batch: expected a dict with keys 'action' and 'cond', got {got}")
@@ -453,15 +505,7 @@ class ConsistencyDistiller:
         n, n_up = j * k, (j + 1) * k  # (B,) positions
         noise = torch.randn(x0.shape, generator=gen, device=x0.device, dtype=x0.dtype)
         x_up = self.schedule.add_noise(x0, noise, n_up)  # (B, ...)
-        pred = self.consistency(self.student, x_up, n_up, cond, "student")  # (B, ...)
-        with torch.no_grad():
-            with _eval_mode(self.teacher):
-                x_hat = self.solver.step(
-                    self._teacher_denoiser(cond), self.schedule, x_up, n_up, n
-                )  # (B, ...)
-            self.target.eval()
-            target = self.consistency(self.target, x_hat, n, cond, "target")  # (B, ...)
-        return self.distance(pred, target)
+        return x0, cond, n, n_up, x_up
 
     def distance(self, pred: Tensor, target: Tensor) -> Tensor:
         """The configured distance, averaged over the batch (a scalar)."""
@@ -477,7 +521,7 @@ class ConsistencyDistiller:
     @torch.no_grad()
     def update_target(self) -> float:
         """``target = mu target + (1 - mu) student`` (buffers copied); returns ``mu``."""
-        mu = self.ema_decay
+        mu = self.ema_decay  # 0 in the warm-up: lerp with weight 1 is an exact copy
         tgt = dict(self.target.named_parameters())
         src = dict(self.student_module.named_parameters())
         if tgt.keys() != src.keys() or any(tgt[k].shape != v.shape for k, v in src.items()):
@@ -689,7 +733,8 @@ def distill(
     """Reference loop: ``steps`` optimizer steps of ``loss -> backward -> step -> update_target``.
 
     Batches are cycled (re-iterated) as needed. Without ``total_steps`` in the config and no
-    progress set by hand, progress is counted over this call's ``steps``. ``checkpoint`` is
+    progress set by hand, progress is counted over this call's ``steps`` (after the warm-up
+    steps still to run). ``checkpoint`` is
     written (with the optimizer state) every ``checkpoint_every`` steps and at the end. A rich
     progress bar shows loss and EMA decay (rank 0 only). Returns the per-step losses.
 
@@ -698,6 +743,7 @@ def distill(
     if not (_is_int(steps) and steps >= 1):
         raise ValueError(f"steps: expected an int >= 1, got {steps!r}")
     count_here = distiller.config.total_steps is None and distiller._progress is None
+    warm = max(distiller.config.warmup_steps - distiller.step, 0)  # warm-up steps left
     params = [p for g in optimizer.param_groups for p in g["params"]]
     losses: list[float] = []
     show = progress and _rank() == 0
@@ -709,7 +755,7 @@ def distill(
         task = bar.add_task("distill", total=steps, loss=float("nan"), ema=0.0) if show else None
         for i in range(steps):
             if count_here:
-                distiller.progress = i / steps
+                distiller.progress = max(i - warm, 0) / max(steps - warm, 1)
             batch = _to_device(next(it), device)
             optimizer.zero_grad(set_to_none=True)
             loss = distiller.loss(batch)

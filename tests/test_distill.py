@@ -122,6 +122,11 @@ def _distiller(config=None, depth=3, **kw):
         ({"ema_schedule": "exp"}, r"`ema_schedule='exp'`: expected one of \['linear', 'cosine'\]"),
         ({"total_steps": 0}, r"`total_steps=0`: expected None or an int >= 1, got 0"),
         ({"seed": -1}, r"`seed=-1`: expected an int >= 0, got -1"),
+        ({"warmup_steps": -1}, r"`warmup_steps=-1`: expected an int >= 0, got -1"),
+        (
+            {"warmup_steps": 5, "total_steps": 5},
+            r"`warmup_steps=5`: expected < total_steps=5 \(some steps must distil\), got 5",
+        ),
     ],
 )
 def test_config_validation(kwargs, message):
@@ -211,6 +216,72 @@ def test_perfect_oracle_student_has_zero_loss(kind, loss):
     bad = ConsistencyDistiller(teacher, OracleStudent(schedule, 0.1), schedule, adapter, config)
     bad.target = OracleStudent(schedule)  # an exact target, a wrong student
     assert bad.loss(batch).item() > 1e-3
+
+
+class CountingTeacher(PointMassTeacher):
+    def __init__(self, schedule):
+        super().__init__(schedule)
+        self.calls = 0
+
+    def forward(self, x, t, c):
+        self.calls += 1
+        return super().forward(x, t, c)
+
+
+@pytest.mark.parametrize("bias", [0.0, 0.1])
+def test_warmup_is_x0_regression_then_distillation(bias):
+    schedule = DiscreteSchedule.make(100)
+    batch = _batch(64, dtype=F64)
+    batch["action"] = batch["cond"]["c"].expand(64, 2).clone()  # data = the point mass
+    teacher = CountingTeacher(schedule)
+    config = DistillConfig(warmup_steps=2, total_steps=6)
+    d = ConsistencyDistiller(
+        teacher, OracleStudent(schedule, bias), schedule, TinyAdapter(), config
+    )
+    mus = []
+    for step in range(6):
+        assert d.in_warmup == (step < 2)
+        loss = d.loss(batch)
+        if step < 2:  # f = c + bias against x0 = c: exactly bias^2, the teacher never asked
+            assert loss.item() == pytest.approx(bias**2, abs=1e-12) and teacher.calls == 0
+        mus.append(d.update_target())
+    assert teacher.calls > 0  # distillation proper asked the teacher
+    # the warm-up copies the student (decay 0); EMA progress counts distillation steps only
+    assert mus == pytest.approx([0.0, 0.0] + [0.95 + 0.049 * k / 4 for k in range(4)], abs=1e-12)
+
+
+def test_warmup_teaches_f_to_denoise():
+    torch.manual_seed(0)
+    teacher = TinyNet()
+    schedule = DiscreteSchedule.make(100)
+    config = DistillConfig(warmup_steps=300, total_steps=301)
+    d = ConsistencyDistiller(teacher, copy.deepcopy(teacher), schedule, TinyAdapter(), config)
+    opt = torch.optim.Adam(d.student.parameters(), lr=3e-3)
+
+    def batch(seed):  # x0 = (c, -c): deterministic given the condition, so E[x0 | x_n] = x0
+        b = _batch(128, seed=seed)
+        b["action"] = torch.cat([b["cond"]["c"], -b["cond"]["c"]], dim=1)
+        return b
+
+    def error():  # f's mean squared error to x0 at every noisy grid position
+        b, errs = batch(10_000), []
+        with torch.no_grad():
+            for n in range(10, 101, 10):
+                pos = torch.full((128,), n)
+                x = schedule.add_noise(b["action"], torch.randn(128, 2), pos)
+                f = d.consistency(d.student, x, pos, b["cond"])
+                errs.append((f - b["action"]).pow(2).mean().item())
+        return sum(errs) / len(errs)
+
+    before = error()
+    for i in range(300):
+        opt.zero_grad(set_to_none=True)
+        d.loss(batch(i)).backward()
+        opt.step()
+        d.update_target()
+    assert error() < 0.05 * before
+    for p, q in zip(d.student.parameters(), d.target.parameters()):
+        assert torch.equal(p, q)  # the target starts distillation as the warmed-up student
 
 
 def test_target_never_gets_grads():
@@ -306,11 +377,12 @@ def _train(d, opt, steps, start):
         d.update_target()
 
 
-def test_resume_is_bit_identical(tmp_path):
+@pytest.mark.parametrize("warmup_steps", [0, 4])  # 4: the checkpoint falls inside the warm-up
+def test_resume_is_bit_identical(tmp_path, warmup_steps):
     torch.manual_seed(0)
     teacher = TinyNet()
     init = copy.deepcopy(teacher)
-    cfg = DistillConfig(total_steps=6, seed=3)
+    cfg = DistillConfig(total_steps=6, seed=3, warmup_steps=warmup_steps)
 
     def fresh():
         student = copy.deepcopy(init)
@@ -381,6 +453,14 @@ def test_driver_and_sampler(tmp_path):
     assert s.sample({"c": torch.rand(5, 1)}).shape == (5, 2)
     with pytest.raises(ValueError, match=r"nfe: expected an int in \[1, 10\]"):
         d.sampler(11)
+
+
+def test_driver_counts_progress_after_the_warmup():
+    d = _distiller(warmup_steps=2)  # no total_steps: the driver counts progress over its call
+    opt = torch.optim.Adam(d.student.parameters(), lr=1e-3)
+    distill(d, [_batch(seed=i) for i in range(3)], 6, opt, progress=False)
+    # the last of the 6 steps (i = 5) ran at progress (5 - 2) / (6 - 2): warm-up not counted
+    assert d.step == 6 and d.progress == pytest.approx(3 / 4)
 
 
 def test_dpt_pruned_student(dpt4):
