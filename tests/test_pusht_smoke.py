@@ -188,3 +188,24 @@ def test_parallel_workers_keep_each_others_provenance(tmp_path):
     prov = record_invocation(path, {**b, "finished_at": "2026-01-01T01:00:09"})
     assert [r["command"] for r in prov["invocations"]] == ["a", "b"]
     assert all(r["finished_at"] for r in json.loads(path.read_text())["invocations"])
+
+
+def test_cached_onnx_is_reused_only_for_the_same_weights(tmp_path):
+    import torch
+
+    from benchmarks.pusht.compress import teacher_sampler
+    from benchmarks.pusht.measure import export_sampler
+    from benchmarks.pusht.policy import ModelConfig
+
+    cfg = ModelConfig(n_layer=1, n_head=2, n_emb=16)
+    torch.manual_seed(0)
+    model = cfg.build().eval()
+    path = tmp_path / "s.onnx"
+    first = export_sampler(teacher_sampler(model, cfg, "ddim", 2), path)
+    made = path.stat().st_mtime_ns
+    again = export_sampler(teacher_sampler(model, cfg, "ddim", 2), path)
+    assert again == first and path.stat().st_mtime_ns == made  # cached
+    with torch.no_grad():  # the cell is retrained into the same folder: stale graph
+        model.pos_emb.add_(0.1)
+    changed = export_sampler(teacher_sampler(model, cfg, "ddim", 2), path)
+    assert changed["fingerprint"] != first["fingerprint"] and path.stat().st_mtime_ns != made

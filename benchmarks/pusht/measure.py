@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .policy import ModelConfig
+from .policy import ModelConfig, write_json
 
 
 def params_m(model: nn.Module) -> float:
@@ -63,17 +63,39 @@ def gflops(sampler: nn.Module, cfg: ModelConfig) -> float:
 PARITY_TOL = 1e-3
 
 
+def sampler_fingerprint(sampler: nn.Module) -> str:
+    """SHA-256 of the sampler's class, step count and every weight: what its graph depends on.
+
+    >>> import torch
+    >>> a, b = torch.nn.Linear(2, 2), torch.nn.Linear(2, 2)
+    >>> sampler_fingerprint(a) == sampler_fingerprint(a), sampler_fingerprint(a) == sampler_fingerprint(b)
+    (True, False)
+    """
+    import hashlib
+
+    h = hashlib.sha256(f"{type(sampler).__name__}:{getattr(sampler, 'nfe', None)}".encode())
+    for name, value in sampler.state_dict().items():
+        h.update(name.encode())
+        h.update(value.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
 def export_sampler(sampler: nn.Module, path: str | os.PathLike) -> dict[str, Any]:
     """The whole sampler as one parity-checked ONNX graph at ``path``
-    (``policyprune.deploy.export``; reused when present). Returns how it was made."""
+    (``policyprune.deploy.export``). A file already there is reused only when its sidecar
+    records the same :func:`sampler_fingerprint` (a retrained cell is re-exported). Returns
+    how it was made."""
     import json
 
     from policyprune.deploy import export
 
     path = Path(path)
     sidecar = path.with_suffix(".json")  # how the file was made, for cached reuse
+    fingerprint = sampler_fingerprint(sampler)
     if path.exists() and sidecar.exists():
-        return json.loads(sidecar.read_text())
+        info = json.loads(sidecar.read_text())
+        if info.get("fingerprint") == fingerprint:
+            return info
     path.parent.mkdir(parents=True, exist_ok=True)
     # An epsilon teacher's first DDIM/DDPM step divides by sqrt(alpha_bar) ~ 5e-4, so float
     # rounding differences between torch and ONNX Runtime (~1e-7) reach ~2e-4 in the actions of
@@ -83,13 +105,14 @@ def export_sampler(sampler: nn.Module, path: str | os.PathLike) -> dict[str, Any
         "path": str(path),
         "exporter": "policyprune.deploy",
         "parity_max_abs_err": result.parity.max_abs_err if result.parity else None,
+        "fingerprint": fingerprint,
     }
-    sidecar.write_text(json.dumps(info))
+    write_json(sidecar, info)
     return info
 
 
 def ort_latency_ms(
-    path: str | os.PathLike, cfg: ModelConfig, repeats: int = 50, warmup: int = 5, threads: int = 1
+    path: str | os.PathLike, repeats: int = 50, warmup: int = 5, threads: int = 1
 ) -> dict[str, float]:
     """Median / p10 / p90 wall time (ms) of one batch-1 ONNX Runtime CPU call."""
     import onnxruntime as ort

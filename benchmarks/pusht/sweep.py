@@ -329,7 +329,7 @@ class Sweep:
     # ---- stage 3: latency ----------------------------------------------------------------------
     def latency(self) -> dict[str, Any]:
         """Export + time every finished cell in this process (the teacher's too)."""
-        mcfg = self.teacher()[2]
+        self.teacher()  # trained / loaded first: the samplers below need it
         torch.set_num_threads(1)
         rows: dict[str, Any] = {}
         done = [c for c in self.cells if (self.run_dir / "cells" / f"{c.name}.json").is_file()]
@@ -342,7 +342,7 @@ class Sweep:
             how = export_sampler(sampler, onnx)
             export_s = time.time() - t0
             row = {
-                **ort_latency_ms(onnx, mcfg, repeats=self.cfg.latency_repeats),
+                **ort_latency_ms(onnx, repeats=self.cfg.latency_repeats),
                 "export_s": export_s,
                 **how,
             }
