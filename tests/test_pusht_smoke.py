@@ -6,6 +6,7 @@ export -> evaluate end to end on a tiny model and 2 eval states.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -209,3 +210,18 @@ def test_cached_onnx_is_reused_only_for_the_same_weights(tmp_path):
         model.pos_emb.add_(0.1)
     changed = export_sampler(teacher_sampler(model, cfg, "ddim", 2), path)
     assert changed["fingerprint"] != first["fingerprint"] and path.stat().st_mtime_ns != made
+
+
+def test_budget_may_change_only_before_anything_is_compressed(tmp_path):
+    from benchmarks.pusht.policy import write_json
+    from benchmarks.pusht.sweep import check_same_config, full_config
+
+    write_json(tmp_path / "sweep_config.json", full_config().to_dict())
+    check_same_config(tmp_path, full_config(budget=2))  # only the teacher exists: allowed
+    (tmp_path / "distill").mkdir()
+    with pytest.raises(ValueError, match=r"other settings \(budget differ\)"):
+        check_same_config(tmp_path, full_config(budget=2))
+    changed_teacher = dataclasses.replace(full_config(), teacher_minutes=1.0)
+    (tmp_path / "distill").rmdir()
+    with pytest.raises(ValueError, match=r"other settings \(teacher_minutes differ\)"):
+        check_same_config(tmp_path, changed_teacher)

@@ -445,17 +445,35 @@ def record_invocation(path: Path, entry: dict[str, Any]) -> dict[str, Any]:
 #: settings that only shape the latency stage, which re-measures every row in one process
 #: anyway, so a folder may be resumed with other values.
 LATENCY_ONLY = ("latency_repeats", "latency_max_graph_nfe")
+#: settings that only shape the compressed models (the prune / distill stages): a folder that
+#: holds no such stage yet (only the teacher and its cells) may be resumed with other values.
+COMPRESSION_ONLY = ("budget",)
 
 
 def check_same_config(run_dir: Path, cfg: SweepConfig) -> None:
-    """Refuse to resume a run folder made with other settings (its cached cells would mix)."""
-    path = Path(run_dir) / "sweep_config.json"
+    """Refuse to resume a run folder made with other settings (its cached cells would mix).
+
+    >>> import tempfile
+    >>> d = Path(tempfile.mkdtemp())
+    >>> write_json(d / "sweep_config.json", full_config().to_dict())
+    >>> check_same_config(d, full_config(budget=2))  # nothing compressed yet: allowed
+    >>> (d / "prune").mkdir()
+    >>> check_same_config(d, full_config(budget=2))
+    Traceback (most recent call last):
+    ...
+    ValueError: ...: made with other settings (budget differ); resume it with the same options or pick another --run folder
+    """
+    run_dir = Path(run_dir)
+    path = run_dir / "sweep_config.json"
     if not path.is_file():
         return
     old = json.loads(path.read_text())
     new = json.loads(json.dumps(cfg.to_dict()))  # tuples -> lists, as stored
+    exempt = set(LATENCY_ONLY)
+    if not any((run_dir / stage).exists() for stage in ("prune", "distill")):
+        exempt |= set(COMPRESSION_ONLY)
     differ = sorted(
-        k for k in new.keys() | old.keys() if k not in LATENCY_ONLY and old.get(k) != new.get(k)
+        k for k in new.keys() | old.keys() if k not in exempt and old.get(k) != new.get(k)
     )
     if differ:
         raise ValueError(
