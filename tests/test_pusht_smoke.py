@@ -165,6 +165,8 @@ def test_smoke_sweep_end_to_end(tmp_path):
     assert cells["first-2-4-cm4"]["meta"]["prune"]["kept"] == {"decoder": [0, 1]}
     for c in cells.values():
         assert 0.0 <= c["eval"]["mean_score"] <= 1.0 and c["gflops"] > 0
+    ol = {p.stem: json.loads(p.read_text()) for p in (run / "fidelity").glob("*.json")}
+    assert set(ol) == set(cells) and all(v["ode_px"] >= 0 and v["data_px"] > 0 for v in ol.values())
     lat = json.loads((run / "latency.json").read_text())["cells"]
     assert set(lat) == set(cells) and all(v["median_ms"] > 0 for v in lat.values())
     assert lat["lightdp-2-4-cm1"]["median_ms"] < lat["teacher-ddpm10"]["median_ms"]
@@ -225,3 +227,32 @@ def test_budget_may_change_only_before_anything_is_compressed(tmp_path):
     (tmp_path / "distill").rmdir()
     with pytest.raises(ValueError, match=r"other settings \(teacher_minutes differ\)"):
         check_same_config(tmp_path, changed_teacher)
+
+
+def test_open_loop_error_is_zero_for_the_reference_and_seeded():
+    import torch
+
+    from benchmarks.pusht.compress import teacher_sampler
+    from benchmarks.pusht.fidelity import OpenLoopSet, open_loop_errors, sample_actions
+    from benchmarks.pusht.policy import ModelConfig
+    from policyprune.data import MinMaxNormalizer
+
+    cfg = ModelConfig(n_layer=1, n_head=2, n_emb=16)
+    torch.manual_seed(0)
+    model = cfg.build().eval()
+    rng = np.random.default_rng(0)
+    norm = MinMaxNormalizer.fit(
+        {"obs": rng.uniform(0, 512, (50, 20)), "action": rng.uniform(0, 512, (50, 2))}
+    )
+    batch = {"action": torch.rand(6, 16, 2) * 2 - 1, "cond": {"cond": torch.rand(6, 2, 20)}}
+    windows = OpenLoopSet.make(batch, seed=3)
+    ref = sample_actions(teacher_sampler(model, cfg, "ddim", 10), windows, norm)
+    same = open_loop_errors(teacher_sampler(model, cfg, "ddim", 10), ref, windows, norm, 2, 8)
+    assert same["ode_px"] == 0.0 and same["data_px"] > 0
+    short = open_loop_errors(teacher_sampler(model, cfg, "ddim", 2), ref, windows, norm, 2, 8)
+    assert short["ode_px"] > 0
+    ddpm = [
+        open_loop_errors(teacher_sampler(model, cfg, "ddpm", 10), ref, windows, norm, 2, 8)
+        for _ in range(2)
+    ]
+    assert ddpm[0] == ddpm[1] and ddpm[0]["ode_px"] > 0  # stochastic, but seeded

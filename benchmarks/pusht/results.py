@@ -30,6 +30,7 @@ COLUMNS = (
     "Score ± std",
     "Retention",
     "Success",
+    "px to ODE / data",
 )
 #: The issue's targets: (label, cell, minimum retention of the teacher's score).
 RETENTION_TARGETS = (
@@ -70,6 +71,8 @@ def collect(run_dir: Path) -> list[dict[str, Any]]:
     rows = []
     for path in sorted((run_dir / "cells").glob("*.json")):
         r = json.loads(path.read_text())
+        ol_path = run_dir / "fidelity" / path.name
+        ol = json.loads(ol_path.read_text()) if ol_path.is_file() else {}
         ev = r["eval"]
         std = (
             ev["std_over_seeds"] if ev.get("std_over_seeds") is not None else ev["std_over_states"]
@@ -98,6 +101,8 @@ def collect(run_dir: Path) -> list[dict[str, Any]]:
                 "selection": r.get("selection"),
                 "scheme": r.get("scheme"),
                 "kept": (r.get("meta", {}).get("prune") or {}).get("kept"),
+                "ode_px": ol.get("ode_px"),
+                "data_px": ol.get("data_px"),
             }
         )
     teacher = next((r for r in rows if r["cell"].startswith("teacher-ddpm")), None)
@@ -235,6 +240,7 @@ def markdown(rows: list[dict[str, Any]], header: dict[str, Any], cap: int = 4) -
                         _fmt(None if r["retention"] is None else 100 * r["retention"], ".1f")
                         + ("" if r["retention"] is None else " %"),
                         f"{r['success_rate']:.2f}",
+                        f"{_fmt(r.get('ode_px'), '.1f')} / {_fmt(r.get('data_px'), '.1f')}",
                     ]
                 )
                 + " |"
@@ -256,7 +262,11 @@ def markdown(rows: list[dict[str, Any]], header: dict[str, Any], cap: int = 4) -
         "multiply-add. Latency: whole sampler in ONNX Runtime (CPU, batch 1, 1 thread), "
         "median; rows measured back to back in one process. ≈: a sampler with more steps than "
         f"{cap} is timed as its {cap}-step graph and scaled linearly (the per-step graph is "
-        "identical; an unrolled 100-step graph costs CPU-minutes and GBs to export).",
+        "identical; an unrolled 100-step graph costs CPU-minutes and GBs to export). "
+        "px to ODE / data: open-loop, on 512 validation windows with the same noise for every "
+        "row, the mean distance (px of the 512-px workspace) of the executed actions to the "
+        "teacher's DDIM endpoint with all steps (what distillation learns to reach; stochastic "
+        "samplers, DDPM and CM with NFE > 1, add their own spread) and to the demonstrations.",
         "",
     ]
     return "\n".join(lines)

@@ -49,6 +49,7 @@ from .compress import (
     teacher_sampler,
 )
 from .env_runner import evaluate, load_eval_states, run_policy, save_strip
+from .fidelity import OpenLoopSet, open_loop_errors, sample_actions
 from .measure import export_sampler, gflops, machine_info, ort_latency_ms, params_m
 from .policy import ChunkPolicy, ModelConfig, load_checkpoint, write_json
 from .train_teacher import DEFAULT_DATA, TrainConfig, make_data, train
@@ -181,7 +182,13 @@ def smoke_config() -> SweepConfig:
         ModelConfig(n_layer=4, n_head=2, n_emb=16),
         TrainConfig(steps=100, batch_size=32, lr=1e-3, warmup_steps=10, checkpoint_every=50),
         10.0,
-        Budget(gate_steps=20, finetune_steps=20, distill_steps=20, batch_size=32),
+        Budget(
+            gate_steps=20,
+            finetune_steps=20,
+            distill_steps=20,
+            distill_warmup_steps=5,
+            batch_size=32,
+        ),
         n_states=2,
         seeds=(0,),
         latency_repeats=5,
@@ -219,6 +226,7 @@ class Sweep:
         load_eval_states(self.states_path, cfg.eval_split)
         self._teacher: tuple[nn.Module, Any, ModelConfig, dict[str, Any]] | None = None
         self._data = None
+        self._open_loop: tuple[OpenLoopSet, torch.Tensor] | None = None
 
     # ---- stage 1 ----------------------------------------------------------------------------
     def teacher(self) -> tuple[nn.Module, Any, ModelConfig, dict[str, Any]]:
@@ -326,6 +334,29 @@ class Sweep:
         write_json(path, out)
         return out
 
+    def open_loop(self, cell: Cell) -> dict[str, Any]:
+        """Open-loop action error of one cell (:mod:`.fidelity`; cached in
+        ``fidelity/<name>.json``), against the teacher's DDIM sampler with all its steps."""
+        path = self.run_dir / "fidelity" / f"{cell.name}.json"
+        if path.is_file():
+            return json.loads(path.read_text())
+        teacher, normalizer, mcfg, _ = self.teacher()
+        if self._open_loop is None:
+            windows = OpenLoopSet.from_data(self.data())
+            ode = teacher_sampler(teacher, mcfg, "ddim", self.cfg.teacher_nfe)
+            self._open_loop = (windows, sample_actions(ode, windows, normalizer))
+        windows, reference = self._open_loop
+        sampler, _ = self.sampler(cell)
+        out = {
+            **open_loop_errors(
+                sampler, reference, windows, normalizer, mcfg.n_obs_steps, mcfg.n_action_steps
+            ),
+            "reference": f"teacher DDIM {self.cfg.teacher_nfe}",
+            "windows": int(windows.noise.shape[0]),
+        }
+        write_json(path, out)
+        return out
+
     # ---- stage 3: latency ----------------------------------------------------------------------
     def latency(self) -> dict[str, Any]:
         """Export + time every finished cell in this process (the teacher's too)."""
@@ -400,7 +431,11 @@ class Sweep:
                 continue
             r = self.run_cell(cell)
             ev = r["eval"]
-            _log(f"cell {cell.name}: score {ev['mean_score']:.3f} success {ev['success_rate']:.2f}")
+            ol = self.open_loop(cell)
+            _log(
+                f"cell {cell.name}: score {ev['mean_score']:.3f} success {ev['success_rate']:.2f}"
+                f" open-loop {ol['ode_px']:.1f} px from the ODE, {ol['data_px']:.1f} from data"
+            )
             publish()
         self.strip()
         if latency:
