@@ -256,3 +256,29 @@ def test_open_loop_error_is_zero_for_the_reference_and_seeded():
         for _ in range(2)
     ]
     assert ddpm[0] == ddpm[1] and ddpm[0]["ode_px"] > 0  # stochastic, but seeded
+
+
+@need_data
+def test_stages_do_not_depend_on_the_global_rng_state(tmp_path):
+    import torch
+
+    from benchmarks.pusht.compress import Budget, distill_stage, prune_stage
+    from benchmarks.pusht.policy import ModelConfig
+    from benchmarks.pusht.train_teacher import TrainConfig, make_data
+
+    cfg = ModelConfig(n_layer=2, n_head=2, n_emb=16, p_drop_attn=0.1)
+    torch.manual_seed(0)
+    teacher = cfg.build().eval().requires_grad_(False)
+    data = make_data(EXPERT, cfg, TrainConfig(max_train_episodes=4))
+    budget = Budget(gate_steps=3, finetune_steps=2, distill_steps=3, distill_warmup_steps=1)
+
+    def build(rng_state_before: int):
+        torch.manual_seed(rng_state_before)  # whatever the process did before the stage
+        pruned, _, _ = prune_stage(teacher, "1:2", "learned", data, cfg, budget, progress=False)
+        torch.manual_seed(rng_state_before + 1)
+        ckpt = tmp_path / f"distill-{rng_state_before}.safetensors"
+        target, _ = distill_stage(teacher, pruned, data, cfg, budget, ckpt, progress=False)
+        return target.state_dict()
+
+    a, b = build(1), build(2)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)

@@ -50,19 +50,23 @@ class Budget:
     gate_steps: int = 1000
     finetune_steps: int = 500
     distill_steps: int = 1500
+    #: x0 warm-up steps before distillation (``DistillConfig.warmup_steps``), on top of
+    #: ``distill_steps``: the pruned student is an epsilon predictor, distillation reads x0.
+    distill_warmup_steps: int = 500
     batch_size: int = 64
     lr: float = 1e-4
-    distill_lr: float = 1e-4
+    #: warm-up + distillation; 1e-4 (the fine-tune's) left the students ~2x further from the
+    #: teacher's ODE endpoint (see the README's distillation follow-up)
+    distill_lr: float = 1e-3
     seed: int = 0
 
     def scaled(self, factor: float) -> Budget:
-        """Step counts times ``factor`` (at least 1 each)."""
+        """Step counts times ``factor`` (at least 1 each; a warm-up of 0 stays 0)."""
+        steps = ("gate_steps", "finetune_steps", "distill_steps")
         return dataclasses.replace(
             self,
-            **{
-                k: max(1, round(getattr(self, k) * factor))
-                for k in ("gate_steps", "finetune_steps", "distill_steps")
-            },
+            **{k: max(1, round(getattr(self, k) * factor)) for k in steps},
+            distill_warmup_steps=round(self.distill_warmup_steps * factor),
         )
 
 
@@ -142,6 +146,9 @@ def prune_stage(
 ) -> tuple[nn.Module, pp.PruneResult, dict[str, Any]]:
     """``selection``: ``learned`` (gates), ``svd`` (score only) or ``first`` (first-N)."""
     t0, schedule = time.time(), cfg.schedule()
+    # Gumbel noise and dropout draw from the global RNG: seeded per stage, so a stage's result
+    # does not depend on what its process ran before (parallel workers, resumed runs).
+    torch.manual_seed(budget.seed)
     student = copy.deepcopy(teacher).requires_grad_(True)  # the teacher itself stays frozen
     if selection == "learned":
         gates = pp.insert_gates(student, pp.PruneConfig(scheme=scheme))
@@ -198,7 +205,9 @@ def distill_stage(
 ) -> tuple[nn.Module, dict[str, Any]]:
     """Consistency-distil ``student`` from ``teacher``; resumes from ``checkpoint``."""
     t0 = time.time()
-    dcfg = DistillConfig(total_steps=budget.distill_steps, seed=budget.seed)
+    warm = budget.distill_warmup_steps
+    total = warm + budget.distill_steps
+    dcfg = DistillConfig(total_steps=total, warmup_steps=warm, seed=budget.seed)
     student.requires_grad_(True)  # stage 1 hands over a frozen EMA copy
     distiller = ConsistencyDistiller(teacher.eval(), student.train(), cfg.schedule(), config=dcfg)
     opt = torch.optim.AdamW(
@@ -206,7 +215,8 @@ def distill_stage(
     )
     if checkpoint.exists():
         distiller.load(checkpoint, opt)
-    left = budget.distill_steps - distiller.step
+    left = total - distiller.step
+    torch.manual_seed(budget.seed + 2 + distiller.step)  # dropout: see prune_stage
     batches = Batches(data, budget.batch_size, budget.seed + 2 + distiller.step)
     losses = []
     if left > 0:

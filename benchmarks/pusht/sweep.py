@@ -211,8 +211,11 @@ class Sweep:
         data_path: Path = DEFAULT_DATA,
         states_path: Path | None = None,
         progress: bool = True,
+        teacher_dir: Path | None = None,
     ) -> None:
         self.run_dir, self.cfg, self.data_path = Path(run_dir), cfg, Path(data_path)
+        #: a finished teacher to load instead of training one into ``<run>/teacher``
+        self.teacher_dir = None if teacher_dir is None else Path(teacher_dir)
         self.states_path = Path(states_path or self.data_path.parent / "pusht_eval_states.json")
         self.progress = progress
         self.cells = [
@@ -231,6 +234,9 @@ class Sweep:
     # ---- stage 1 ----------------------------------------------------------------------------
     def teacher(self) -> tuple[nn.Module, Any, ModelConfig, dict[str, Any]]:
         """The teacher (trained on first use; a finished / time-capped one is reused)."""
+        if self._teacher is None and self.teacher_dir is not None:
+            self._teacher = load_checkpoint(self.teacher_dir)
+            self._teacher[0].requires_grad_(False)
         if self._teacher is None:
             out = self.run_dir / "teacher"
             train(
