@@ -106,3 +106,17 @@ def test_pruned_what_if_keeps_the_original():
     assert len(small.policy.decoder.layers) == 1 and len(spec.policy.decoder.layers) == 4
     assert small.nfe == 4 and spec.nfe == 100
     assert "svd-scores" in small.notes[-1] and small.name.startswith("tiny [1:4]")
+
+
+def test_interleaved_timing_rotates_and_counts():
+    from policyprune.bench.latency import time_interleaved
+
+    order = []
+    calls = {n: (lambda n=n: order.append(n)) for n in "abc"}
+    times = time_interleaved(calls, rounds=3, per_round=2, warmup=1)
+    assert {k: len(v) for k, v in times.items()} == {"a": 6, "b": 6, "c": 6}
+    assert order[:3] == ["a", "b", "c"]  # warm-up: once each
+    rounds = ["".join(order[3 + 6 * r : 3 + 6 * (r + 1)]) for r in range(3)]
+    assert rounds == ["aabbcc", "bbccaa", "ccaabb"]  # every round starts one further on
+    with pytest.raises(ValueError, match="rounds >= 1"):
+        time_interleaved(calls, rounds=0)

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import os
 import statistics
-import time
 from pathlib import Path
 from typing import Any
 
@@ -112,35 +111,48 @@ def export_sampler(sampler: nn.Module, path: str | os.PathLike) -> dict[str, Any
 
 
 def ort_latency_ms(
-    path: str | os.PathLike, repeats: int = 50, warmup: int = 5, threads: int = 1
-) -> dict[str, float]:
-    """Median / p10 / p90 wall time (ms) of one batch-1 ONNX Runtime CPU call."""
+    paths: dict[str, str | os.PathLike],
+    rounds: int = 10,
+    warmup: int = 5,
+    threads: int = 1,
+    per_round: int = 5,
+) -> dict[str, dict[str, float]]:
+    """Median / p10 / p90 wall time (ms) of one batch-1 ONNX Runtime CPU call of every graph.
+
+    All graphs are loaded first and timed round-robin
+    (:func:`policyprune.bench.latency.time_interleaved`, ``rounds x per_round`` calls each), so
+    a slowdown of the shared machine during the measurement hits every row alike.
+    """
     import onnxruntime as ort
 
-    so = ort.SessionOptions()
-    so.intra_op_num_threads, so.inter_op_num_threads = threads, 1
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-    rng = np.random.default_rng(0)
-    feeds = {}
-    for inp in sess.get_inputs():  # a symbolic (dynamic) axis is the batch: 1
-        shape = [d if isinstance(d, int) else 1 for d in inp.shape]
-        feeds[inp.name] = rng.standard_normal(shape).astype(np.float32)
-    for _ in range(warmup):
-        sess.run(None, feeds)
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        sess.run(None, feeds)
-        times.append((time.perf_counter() - t) * 1e3)
-    q = np.percentile(times, [10, 90])
-    return {
-        "median_ms": statistics.median(times),
-        "p10_ms": float(q[0]),
-        "p90_ms": float(q[1]),
-        "repeats": repeats,
-        "threads": threads,
-    }
+    from policyprune.bench.latency import time_interleaved
+
+    calls = {}
+    for name, path in paths.items():
+        so = ort.SessionOptions()
+        so.intra_op_num_threads, so.inter_op_num_threads = threads, 1
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        rng = np.random.default_rng(0)
+        feeds = {}
+        for inp in sess.get_inputs():  # a symbolic (dynamic) axis is the batch: 1
+            shape = [d if isinstance(d, int) else 1 for d in inp.shape]
+            feeds[inp.name] = rng.standard_normal(shape).astype(np.float32)
+        calls[name] = lambda sess=sess, feeds=feeds: sess.run(None, feeds)
+    times = time_interleaved(calls, rounds=rounds, per_round=per_round, warmup=warmup)
+    out = {}
+    for name, ts in times.items():
+        ms = [t * 1e3 for t in ts]
+        q = np.percentile(ms, [10, 90])
+        out[name] = {
+            "median_ms": statistics.median(ms),
+            "p10_ms": float(q[0]),
+            "p90_ms": float(q[1]),
+            "repeats": len(ms),
+            "threads": threads,
+            "timing": f"interleaved: {rounds} round-robin rounds x {per_round} calls",
+        }
+    return out
 
 
 def machine_info() -> dict[str, Any]:

@@ -371,18 +371,21 @@ class Sweep:
         rows: dict[str, Any] = {}
         done = [c for c in self.cells if (self.run_dir / "cells" / f"{c.name}.json").is_file()]
         cap = self.cfg.latency_max_graph_nfe
-        for cell in done:
+        graphs: dict[str, Path] = {}
+        made: dict[str, tuple[Cell, dict[str, Any]]] = {}
+        for cell in done:  # export everything first: timing then interleaves all rows
             timed = dataclasses.replace(cell, nfe=cap) if cap and cell.nfe > cap else cell
             sampler, _ = self.sampler(timed)
             t0 = time.time()
             onnx = self.run_dir / "onnx" / f"{timed.name}-nfe{timed.nfe}.onnx"
             how = export_sampler(sampler, onnx)
-            export_s = time.time() - t0
-            row = {
-                **ort_latency_ms(onnx, repeats=self.cfg.latency_repeats),
-                "export_s": export_s,
-                **how,
-            }
+            graphs[cell.name] = onnx
+            made[cell.name] = (timed, {"export_s": time.time() - t0, **how})
+        rounds = max(1, self.cfg.latency_repeats // 5)  # 5 calls per round
+        timings = ort_latency_ms(graphs, rounds=rounds, per_round=5)
+        for cell in done:
+            timed, how = made[cell.name]
+            row = {**timings[cell.name], **how}
             if timed is not cell:  # per-step cost is the same: scale the shorter graph
                 row = {
                     **row,
@@ -394,7 +397,8 @@ class Sweep:
             rows[cell.name] = row
             _log(f"latency {cell.name}: {row['median_ms']:.2f} ms")
         out = {
-            "backend": "onnxruntime CPUExecutionProvider, batch 1, 1 intra-op thread",
+            "backend": "onnxruntime CPUExecutionProvider, batch 1, 1 intra-op thread, all rows "
+            "timed round-robin",
             "machine": machine_info(),
             "measured_at": _now(),
             "cells": rows,

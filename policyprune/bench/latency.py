@@ -130,6 +130,43 @@ def time_calls(
     return times
 
 
+def time_interleaved(
+    calls: Mapping[str, Callable[[], Any]],
+    *,
+    rounds: int = 10,
+    per_round: int = 5,
+    warmup: int = 2,
+) -> dict[str, list[float]]:
+    """Seconds per call of every ``calls[name]()``, timed in ``rounds`` round-robin rounds.
+
+    Each round runs every call ``per_round`` times, starting at a rotating position. A slowdown
+    of a shared machine then falls on every call alike, so ratios between them stay meaningful,
+    which timing each call in one block does not give.
+
+    >>> t = time_interleaved({"a": lambda: None, "b": lambda: None}, rounds=3, per_round=2)
+    >>> {k: len(v) for k, v in t.items()}
+    {'a': 6, 'b': 6}
+    """
+    if rounds < 1 or per_round < 1 or warmup < 0:
+        raise ValueError(
+            f"rounds >= 1, per_round >= 1 and warmup >= 0 expected, got {rounds}, {per_round}, "
+            f"{warmup}"
+        )
+    names = list(calls)
+    for name in names:
+        for _ in range(warmup):
+            calls[name]()
+    times: dict[str, list[float]] = {name: [] for name in names}
+    for r in range(rounds):
+        k = r % max(len(names), 1)
+        for name in names[k:] + names[:k]:
+            for _ in range(per_round):
+                start = time.perf_counter()
+                calls[name]()
+                times[name].append(time.perf_counter() - start)
+    return times
+
+
 class Backend:
     """Base class: ``name``, ``unavailable_reason()``, ``prepare(graph)``, ``measure(runner)``.
 
@@ -402,4 +439,5 @@ __all__ = [
     "parse_backends",
     "summarize",
     "time_calls",
+    "time_interleaved",
 ]
