@@ -282,3 +282,19 @@ def test_stages_do_not_depend_on_the_global_rng_state(tmp_path):
 
     a, b = build(1), build(2)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_floor_policy_and_gain_over_the_floor():
+    from benchmarks.pusht.floor import HoldPolicy
+    from benchmarks.pusht.results import check_targets
+
+    obs = np.arange(80.0).reshape(2, 2, 20)
+    assert HoldPolicy(8)(obs).shape == (2, 8, 2)
+    assert (HoldPolicy(8)(obs)[:, :, :] == obs[:, -1:, 18:20]).all()
+    rows = [
+        {"cell": "teacher-ddpm100", "score": 0.3, "retention": 1.0, "score_std": 0.01},
+        {"cell": "lightdp-4-8-cm4", "score": 0.2, "retention": 2 / 3, "score_std": 0.01},
+    ]
+    gain = [t for t in check_targets(rows, floor=0.1) if "floor" in t["target"]]
+    assert [t["measured"] for t in gain] == ["50.0 %"]  # (0.2 - 0.1) / (0.3 - 0.1)
+    assert not [t for t in check_targets(rows) if "floor" in t["target"]]

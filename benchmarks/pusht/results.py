@@ -111,10 +111,11 @@ def collect(run_dir: Path) -> list[dict[str, Any]]:
     return sorted(rows, key=lambda x: (x["group"] != "main", order.get(x["cell"], 99)))
 
 
-def check_targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def check_targets(rows: list[dict[str, Any]], floor: float | None = None) -> list[dict[str, Any]]:
     """The issue's targets against the measured rows: ``met`` is None while a cell is missing.
 
-    ``within_noise`` marks comparisons whose gap is smaller than the summed seed stds.
+    ``within_noise`` marks comparisons whose gap is smaller than the summed seed stds. With the
+    no-op ``floor`` score (:mod:`.floor`), the retention cells are also shown above that floor.
 
     >>> rows = [{"cell": "lightdp-4-8-cm4", "retention": 0.995, "score": 0.5, "score_std": 0.01}]
     >>> [t["met"] for t in check_targets(rows)]
@@ -169,6 +170,18 @@ def check_targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                     r["score"] / ddim4["score"],
                 )
             )
+    teacher = next((r for r in rows if r["cell"].startswith("teacher-ddpm")), None)
+    if floor is not None and teacher is not None and teacher["score"] > floor:
+        for label, cell, _ in RETENTION_TARGETS:
+            r = by.get(cell)
+            if r is not None:
+                out.append(
+                    _reference(
+                        f"{label.split(' keeps')[0]}: its gain over the no-op floor "
+                        f"({floor:.3f}) vs. the teacher's",
+                        (r["score"] - floor) / (teacher["score"] - floor),
+                    )
+                )
     ode = by.get("teacher-ddim100")
     if ode is not None and ode.get("retention") is not None:
         # Consistency distillation follows the teacher's probability-flow ODE (DDIM), so the
@@ -207,7 +220,9 @@ def _fmt(v: Any, spec: str) -> str:
     return "—" if v is None else format(v, spec)
 
 
-def markdown(rows: list[dict[str, Any]], header: dict[str, Any], cap: int = 4) -> str:
+def markdown(
+    rows: list[dict[str, Any]], header: dict[str, Any], cap: int = 4, floor: float | None = None
+) -> str:
     """The table as markdown, main rows then ablations, with the provenance above it."""
     lines = ["# Push-T (low-dim keypoints): LightDP compression of DP-T on CPU", ""]
     for k, v in header.items():
@@ -246,7 +261,7 @@ def markdown(rows: list[dict[str, Any]], header: dict[str, Any], cap: int = 4) -
                 + " |"
             )
     lines += ["", "## Targets", "", "| Target | Measured | Met |", "|---|---|---|"]
-    for t in check_targets(rows):
+    for t in check_targets(rows, floor):
         met = {None: "not measured yet", True: "yes", False: "**no**"}[t["met"]]
         if t.get("diagnostic"):
             met = "(reference, not a target)"
@@ -260,7 +275,7 @@ def markdown(rows: list[dict[str, Any]], header: dict[str, Any], cap: int = 4) -
         "± is the std over eval seeds (sampling noise) when there are several seeds, "
         "else over eval states. GFLOPs: whole sampler, batch 1, 2 FLOPs per "
         "multiply-add. Latency: whole sampler in ONNX Runtime (CPU, batch 1, 1 thread), "
-        "median; rows measured back to back in one process. ≈: a sampler with more steps than "
+        "median; all rows loaded in one process and timed round-robin (5 calls per row per round), so a slowdown of the machine hits every row alike. ≈: a sampler with more steps than "
         f"{cap} is timed as its {cap}-step graph and scaled linearly (the per-step graph is "
         "identical; an unrolled 100-step graph costs CPU-minutes and GBs to export). "
         "px to ODE / data: open-loop, on 512 validation windows with the same noise for every "
@@ -292,6 +307,9 @@ def write_results(
         provenance = json.loads(prov_path.read_text())
     prov = dict(provenance or {})
     curve = teacher_curve(run_dir / "teacher" / "log.jsonl")
+    floor_path = run_dir / "floor.json"
+    floor_run = json.loads(floor_path.read_text()) if floor_path.is_file() else None
+    floor = floor_run["mean_score"] if floor_run else None
     header = {
         "commands (UTC start / end)": "; ".join(
             f"`{c['command']}` ({c.get('started_at', '?')} / "
@@ -314,16 +332,21 @@ def write_results(
         )
         or "—",
         "eval": (f"{rows[0]['n_states']} test states x seeds {rows[0]['seeds']}" if rows else "—"),
+        "no-op floor (hold the agent still; `python -m benchmarks.pusht.floor`)": "—"
+        if floor_run is None
+        else f"score {floor:.3f}, success {floor_run['success_rate']:.2f} "
+        "(test states whose block already overlaps the goal)",
     }
     md = out_dir / "pusht_table2.md"
-    text = markdown(rows, header, (config or {}).get("latency_max_graph_nfe", 4))
+    text = markdown(rows, header, (config or {}).get("latency_max_graph_nfe", 4), floor)
     atomic_write(md, lambda p: Path(p).write_text(text))
     js = out_dir / "pusht_table2.json"
     write_json(
         js,
         {
             "rows": rows,
-            "targets": check_targets(rows),
+            "targets": check_targets(rows, floor),
+            "floor": floor_run,
             "provenance": prov,
             "header": header,
             "config": config,
