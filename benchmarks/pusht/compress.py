@@ -216,8 +216,9 @@ def distill_stage(
     if checkpoint.exists():
         distiller.load(checkpoint, opt)
     left = total - distiller.step
-    torch.manual_seed(budget.seed + 2 + distiller.step)  # dropout: see prune_stage
-    batches = Batches(data, budget.batch_size, budget.seed + 2 + distiller.step)
+    stream = budget.seed + 2 + distiller.step  # fresh draws after a resume
+    torch.manual_seed(stream)  # dropout: see prune_stage
+    batches = Batches(data, budget.batch_size, stream)
     losses = []
     if left > 0:
         losses = distill(

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import shlex
 import shutil
 import sys
@@ -27,7 +26,7 @@ import torch
 
 from .compress import Budget
 from .policy import atomic_write, write_json
-from .sweep import Sweep, SweepConfig, full_config
+from .sweep import Sweep, SweepConfig, check_same_config, full_config
 
 HERE = Path(__file__).resolve().parent
 #: (name, x0 warm-up steps, distillation lr); the steps of distillation proper stay the sweep's.
@@ -58,11 +57,7 @@ def variant_config(base: SweepConfig, warmup: int, lr: float) -> SweepConfig:
 def run_variants(run: Path, progress: bool = True) -> list[dict[str, Any]]:
     """Every variant's two cells (cached in ``<run>/variants/<slug>/``); rows for the table."""
     base = full_config()
-    saved = run / "sweep_config.json"
-    if saved.is_file() and json.loads(saved.read_text())["budget"] != json.loads(
-        json.dumps(dataclasses.asdict(base.budget))
-    ):
-        raise ValueError(f"{run}: made with another budget than the default; rerun the sweep")
+    check_same_config(run, base)  # the variants change the documented run's budget only
     for needed in (run / "teacher", run / "prune" / STAGE):
         if not needed.exists():
             raise ValueError(f"{run}: missing {needed.name} (run the sweep's 4:8 cells first)")

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .env_runner import evaluate, load_eval_states
-from .policy import write_json
+from .policy import ModelConfig, write_json
 from .train_teacher import DEFAULT_DATA
 
 HERE = Path(__file__).resolve().parent
@@ -48,7 +48,14 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--run", type=Path, default=HERE / "runs" / "full", help="sweep folder")
     a = p.parse_args(argv)
     states = load_eval_states(a.eval_states_file, "test")[: a.states]
-    ev = evaluate(lambda seed: HoldPolicy(8), states, [0], n_obs_steps=2, n_action_steps=8)
+    cfg = ModelConfig()  # the benchmark's observation / action windows
+    ev = evaluate(
+        lambda seed: HoldPolicy(cfg.n_action_steps),
+        states,
+        [0],
+        n_obs_steps=cfg.n_obs_steps,
+        n_action_steps=cfg.n_action_steps,
+    )
     out = {
         "policy": "hold the agent position (no-op)",
         "measured_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),

@@ -58,6 +58,8 @@ def gflops(sampler: nn.Module, cfg: ModelConfig) -> float:
     return per_call.flops * sampler.network_calls / 1e9
 
 
+#: calls of one row per round-robin round of the latency timing (:func:`ort_latency_ms`).
+LATENCY_PER_ROUND = 5
 #: max |ONNX Runtime - torch| accepted for an exported sampler, in normalised action units.
 PARITY_TOL = 1e-3
 
@@ -115,7 +117,7 @@ def ort_latency_ms(
     rounds: int = 10,
     warmup: int = 5,
     threads: int = 1,
-    per_round: int = 5,
+    per_round: int = LATENCY_PER_ROUND,
 ) -> dict[str, dict[str, float]]:
     """Median / p10 / p90 wall time (ms) of one batch-1 ONNX Runtime CPU call of every graph.
 

@@ -17,7 +17,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from .measure import machine_info
+from .measure import LATENCY_PER_ROUND, machine_info
 from .policy import atomic_write, write_json
 
 COLUMNS = (
@@ -105,10 +105,19 @@ def collect(run_dir: Path) -> list[dict[str, Any]]:
                 "data_px": ol.get("data_px"),
             }
         )
-    teacher = next((r for r in rows if r["cell"].startswith("teacher-ddpm")), None)
+    teacher = teacher_row(rows)
     for r in rows:  # retention = score / the teacher's (as trained: DDPM, all steps)
         r["retention"] = r["score"] / teacher["score"] if teacher and teacher["score"] else None
     return sorted(rows, key=lambda x: (x["group"] != "main", order.get(x["cell"], 99)))
+
+
+def teacher_row(rows: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """The teacher as trained (DDPM, all steps): the row every retention is relative to.
+
+    >>> teacher_row([{"cell": "teacher-ddim4"}, {"cell": "teacher-ddpm100"}])["cell"]
+    'teacher-ddpm100'
+    """
+    return next((r for r in rows if r["cell"].startswith("teacher-ddpm")), None)
 
 
 def check_targets(rows: list[dict[str, Any]], floor: float | None = None) -> list[dict[str, Any]]:
@@ -170,7 +179,7 @@ def check_targets(rows: list[dict[str, Any]], floor: float | None = None) -> lis
                     r["score"] / ddim4["score"],
                 )
             )
-    teacher = next((r for r in rows if r["cell"].startswith("teacher-ddpm")), None)
+    teacher = teacher_row(rows)
     if floor is not None and teacher is not None and teacher["score"] > floor:
         for label, cell, _ in RETENTION_TARGETS:
             r = by.get(cell)
@@ -275,8 +284,8 @@ def markdown(
         "± is the std over eval seeds (sampling noise) when there are several seeds, "
         "else over eval states. GFLOPs: whole sampler, batch 1, 2 FLOPs per "
         "multiply-add. Latency: whole sampler in ONNX Runtime (CPU, batch 1, 1 thread), "
-        "median; all rows loaded in one process and timed round-robin (5 calls per row per "
-        "round), so a slowdown of the machine hits every row alike. ≈: a sampler with more "
+        "median; all rows loaded in one process and timed round-robin "
+        f"({LATENCY_PER_ROUND} calls per row per round), so a slowdown of the machine hits every row alike. ≈: a sampler with more "
         "steps than "
         f"{cap} is timed as its {cap}-step graph and scaled linearly (the per-step graph is "
         "identical; an unrolled 100-step graph costs CPU-minutes and GBs to export). "

@@ -50,7 +50,14 @@ from .compress import (
 )
 from .env_runner import evaluate, load_eval_states, run_policy, save_strip
 from .fidelity import OpenLoopSet, open_loop_errors, sample_actions
-from .measure import export_sampler, gflops, machine_info, ort_latency_ms, params_m
+from .measure import (
+    LATENCY_PER_ROUND,
+    export_sampler,
+    gflops,
+    machine_info,
+    ort_latency_ms,
+    params_m,
+)
 from .policy import ChunkPolicy, ModelConfig, load_checkpoint, write_json
 from .train_teacher import DEFAULT_DATA, TrainConfig, make_data, train
 
@@ -233,22 +240,22 @@ class Sweep:
 
     # ---- stage 1 ----------------------------------------------------------------------------
     def teacher(self) -> tuple[nn.Module, Any, ModelConfig, dict[str, Any]]:
-        """The teacher (trained on first use; a finished / time-capped one is reused)."""
-        if self._teacher is None and self.teacher_dir is not None:
-            self._teacher = load_checkpoint(self.teacher_dir)
-            self._teacher[0].requires_grad_(False)
+        """The teacher (trained on first use unless ``teacher_dir`` was given; a finished /
+        time-capped one is reused)."""
         if self._teacher is None:
-            out = self.run_dir / "teacher"
-            train(
-                self.data_path,
-                out,
-                self.cfg.teacher,
-                self.cfg.teacher_train,
-                max_minutes=self.cfg.teacher_minutes,
-                progress=self.progress,
-                states_path=self.states_path,
-            )
-            self._teacher = load_checkpoint(out)
+            src = self.teacher_dir
+            if src is None:
+                src = self.run_dir / "teacher"
+                train(
+                    self.data_path,
+                    src,
+                    self.cfg.teacher,
+                    self.cfg.teacher_train,
+                    max_minutes=self.cfg.teacher_minutes,
+                    progress=self.progress,
+                    states_path=self.states_path,
+                )
+            self._teacher = load_checkpoint(src)
             self._teacher[0].requires_grad_(False)
         return self._teacher
 
@@ -381,8 +388,8 @@ class Sweep:
             how = export_sampler(sampler, onnx)
             graphs[cell.name] = onnx
             made[cell.name] = (timed, {"export_s": time.time() - t0, **how})
-        rounds = max(1, self.cfg.latency_repeats // 5)  # 5 calls per round
-        timings = ort_latency_ms(graphs, rounds=rounds, per_round=5)
+        rounds = max(1, self.cfg.latency_repeats // LATENCY_PER_ROUND)
+        timings = ort_latency_ms(graphs, rounds=rounds)
         for cell in done:
             timed, how = made[cell.name]
             row = {**timings[cell.name], **how}
