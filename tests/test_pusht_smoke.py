@@ -179,6 +179,26 @@ def test_smoke_sweep_end_to_end(tmp_path):
     assert {p: p.stat().st_mtime for p in (run / "cells").glob("*.json")} == before
 
 
+@need_data
+def test_teacher_trains_on_its_own_threads_and_restores_the_callers(tmp_path):
+    import torch
+
+    from benchmarks.pusht.policy import ModelConfig, load_checkpoint
+    from benchmarks.pusht.train_teacher import TrainConfig, train
+
+    before = torch.get_num_threads()
+    caller = 2 if before == 1 else 1
+    own = 3 - caller  # whichever of 1 / 2 the caller is not using
+    cfg = TrainConfig(steps=2, batch_size=4, warmup_steps=1, checkpoint_every=1, threads=own)
+    torch.set_num_threads(caller)
+    try:
+        train(EXPERT, tmp_path, ModelConfig(n_layer=1, n_head=2, n_emb=16), cfg, progress=False)
+        assert torch.get_num_threads() == caller
+    finally:
+        torch.set_num_threads(before)
+    assert load_checkpoint(tmp_path)[3]["threads"] == own
+
+
 def test_parallel_workers_keep_each_others_provenance(tmp_path):
     from benchmarks.pusht.sweep import record_invocation
 

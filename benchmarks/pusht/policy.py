@@ -38,8 +38,9 @@ class ModelConfig:
     """DP-T low-dim (Diffusion Policy's ``train_diffusion_transformer_lowdim_pusht``), except
     the width: ``n_emb = 64`` (paper / upstream: 256). Training is compute-bound on a CPU, so
     the narrower model sees more samples per hour (see ``benchmarks/pusht/README.md``). Everything else is upstream's: 8 layers, 4 heads, causal attention, MLP
-    condition encoder, dropout 0 / 0.01, DDPM epsilon, 100 steps, squaredcos_cap_v2, x0 clipped
-    to [-1, 1]."""
+    condition encoder, DDPM epsilon, 100 steps, squaredcos_cap_v2, x0 clipped
+    to [-1, 1]. Attention dropout is 0 (upstream 0.01): drawing its masks took a quarter of a
+    CPU training step, for regularisation that a 0.01 rate hardly gives."""
 
     n_layer: int = 8
     n_head: int = 4
@@ -50,7 +51,7 @@ class ModelConfig:
     obs_dim: int = OBS_DIM
     action_dim: int = ACTION_DIM
     p_drop_emb: float = 0.0
-    p_drop_attn: float = 0.01
+    p_drop_attn: float = 0.0
     num_train_timesteps: int = 100
     beta_schedule: str = "squaredcos_cap_v2"
 

@@ -187,7 +187,9 @@ def smoke_config() -> SweepConfig:
     states, one scheme (2:4, so first-N keeps blocks 0, 1): exercises every stage."""
     return SweepConfig(
         ModelConfig(n_layer=4, n_head=2, n_emb=16),
-        TrainConfig(steps=100, batch_size=32, lr=1e-3, warmup_steps=10, checkpoint_every=50),
+        TrainConfig(
+            steps=100, batch_size=32, lr=1e-3, warmup_steps=10, checkpoint_every=50, threads=1
+        ),
         10.0,
         Budget(
             gate_steps=20,

@@ -4,9 +4,10 @@ Recipe (Diffusion Policy's ``train_diffusion_transformer_lowdim_pusht_workspace`
 DDPM epsilon loss, 100 steps, squaredcos_cap_v2; AdamW (betas 0.9/0.95, weight decay 0.1 on
 matrices) with linear warmup + cosine decay; EMA with power-0.75 warmup (max 0.9999) whose
 weights are the ones evaluated; horizon 16, 2 observation steps, 8 action steps; windows padded
-as upstream; 2 % validation episodes. CPU deviations, on purpose: width 64 (upstream 256), 16000
-steps at batch 64 and lr 1e-3 (upstream: 1e-4 at batch 256 for 8000 epochs), all 200
-training episodes (upstream caps the human set at 90).
+as upstream; 2 % validation episodes. CPU deviations, on purpose: width 64 (upstream 256),
+attention dropout 0 (upstream 0.01), 24000 steps at batch 128 and lr 1e-3 on both cores
+(upstream: 1e-4 at batch 256 for 8000 epochs), all 200 training episodes (upstream caps the
+human set at 90).
 
 Files in ``--out``: ``config.json`` + ``model.safetensors`` (EMA weights + normaliser, what
 everything downstream loads), ``train_state.safetensors`` (raw weights, EMA, optimizer, step;
@@ -53,8 +54,8 @@ DEFAULT_DATA = Path(__file__).resolve().parents[3] / "shared/datasets/pusht/push
 class TrainConfig:
     """Optimisation settings of the teacher (see the module docstring for the deviations)."""
 
-    steps: int = 16000
-    batch_size: int = 64
+    steps: int = 24000
+    batch_size: int = 128
     lr: float = 1e-3
     weight_decay: float = 0.1
     betas: tuple[float, float] = (0.9, 0.95)
@@ -67,6 +68,8 @@ class TrainConfig:
     eval_every: int = 0  # rollout check every N steps (0: off)
     eval_states: int = 10
     eval_nfe: int = 10
+    #: intra-op threads while training: the teacher trains alone, before the sweep's workers
+    threads: int = 2
 
     def lr_at(self, step: int) -> float:
         """Linear warmup then cosine to 0 (diffusers' ``cosine`` schedule)."""
@@ -220,8 +223,26 @@ def train(
     """Train (or resume) the teacher into ``out``; returns the final ``config.json`` content.
 
     Stops early, with everything saved, once the wall time summed over all invocations passes
-    ``max_minutes`` (a rerun then returns at once; raise the cap to continue).
+    ``max_minutes`` (a rerun then returns at once; raise the cap to continue). Runs on
+    ``cfg.threads`` intra-op threads and restores the caller's setting afterwards.
     """
+    before = torch.get_num_threads()
+    torch.set_num_threads(cfg.threads)
+    try:
+        return _train(data_path, out, model_cfg, cfg, max_minutes, progress, states_path)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _train(
+    data_path: str | os.PathLike,
+    out: str | os.PathLike,
+    model_cfg: ModelConfig,
+    cfg: TrainConfig,
+    max_minutes: float | None,
+    progress: bool,
+    states_path: Path | None,
+) -> dict[str, Any]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     state_path, log_path = out / "train_state.safetensors", out / "log.jsonl"
@@ -340,10 +361,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--eval-every", type=int, default=0)
     p.add_argument("--checkpoint-every", type=int, default=TrainConfig.checkpoint_every)
     p.add_argument("--max-minutes", type=float, default=None)
-    p.add_argument("--threads", type=int, default=1)  # 2 threads thrash on a shared 2-core box
+    p.add_argument("--threads", type=int, default=TrainConfig.threads)
     p.add_argument("--seed", type=int, default=TrainConfig.seed)
     a = p.parse_args(argv)
-    torch.set_num_threads(a.threads)
     mcfg = ModelConfig(n_emb=a.n_emb, n_layer=a.n_layer)
     tcfg = TrainConfig(
         steps=a.steps,
@@ -352,6 +372,7 @@ def main(argv: list[str] | None = None) -> None:
         eval_every=a.eval_every,
         checkpoint_every=a.checkpoint_every,
         seed=a.seed,
+        threads=a.threads,
         warmup_steps=min(TrainConfig.warmup_steps, max(1, a.steps // 10)),
     )
     train(a.data, a.out, mcfg, tcfg, max_minutes=a.max_minutes)
