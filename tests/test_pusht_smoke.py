@@ -318,3 +318,21 @@ def test_floor_policy_and_gain_over_the_floor():
     gain = [t for t in check_targets(rows, floor=0.1) if "floor" in t["target"]]
     assert [t["measured"] for t in gain] == ["50.0 %"]  # (0.2 - 0.1) / (0.3 - 0.1)
     assert not [t for t in check_targets(rows) if "floor" in t["target"]]
+
+
+@need_data
+def test_throughput_rows_are_relative_to_the_first_setting_and_restore_threads():
+    import torch
+
+    from benchmarks.pusht.throughput import Setting, measure, to_markdown
+
+    before = torch.get_num_threads()
+    settings = (Setting("a", 0.01, 1, 8), Setting("b", 0.0, 2, 16))
+    rows = measure(settings, rounds=1, per_round=1)
+    assert torch.get_num_threads() == before
+    assert [r["name"] for r in rows] == ["a", "b"] and rows[0]["vs_first"] == 1.0
+    for r in rows:
+        assert r["samples_per_s"] == pytest.approx(r["batch_size"] / r["ms_per_step"] * 1e3)
+    assert rows[1]["vs_first"] == pytest.approx(rows[1]["samples_per_s"] / rows[0]["samples_per_s"])
+    md = to_markdown(rows, {"command": "x"})
+    assert md.count("\n| ") == 3 and "| a | " in md  # header + one line per setting
