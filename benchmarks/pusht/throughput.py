@@ -95,6 +95,7 @@ def measure(settings: tuple[Setting, ...], rounds: int, per_round: int) -> list[
 
 
 def to_markdown(rows: list[dict[str, Any]], header: dict[str, Any]) -> str:
+    """The header as bullets, then one table line per setting."""
     lines = ["# Push-T teacher: training throughput per setting", ""]
     lines += [f"- **{k}**: {v}" for k, v in header.items()]
     lines += [
