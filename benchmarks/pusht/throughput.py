@@ -24,10 +24,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from policyprune.atomic import atomic_path
-
 from .measure import machine_info
-from .policy import ModelConfig, write_json
+from .policy import ModelConfig, atomic_write, write_json
 from .train_teacher import DEFAULT_DATA, TrainConfig, diffusion_loss, make_data
 
 HERE = Path(__file__).resolve().parent
@@ -73,16 +71,13 @@ def training_step(setting: Setting, model_cfg: ModelConfig, data: Any) -> Callab
 
 def measure(settings: tuple[Setting, ...], rounds: int, per_round: int) -> list[dict[str, Any]]:
     """Median ms per step and samples/s of every setting, timed round-robin."""
-    from policyprune.bench.latency import time_interleaved
+    from policyprune.bench.latency import time_interleaved, torch_threads
 
     model_cfg = ModelConfig()
     data = make_data(DEFAULT_DATA, model_cfg, TrainConfig())
     calls = {s.name: training_step(s, model_cfg, data) for s in settings}
-    before = torch.get_num_threads()
-    try:
+    with torch_threads(None):  # each call sets its own; the caller's comes back after
         times = time_interleaved(calls, rounds=rounds, per_round=per_round, warmup=3)
-    finally:
-        torch.set_num_threads(before)
     rows = []
     for s in settings:
         ms = float(np.median(times[s.name])) * 1e3
@@ -130,10 +125,10 @@ def main(argv: list[str] | None = None) -> None:
         "machine": machine_info(),
         "rounds x steps per round": f"{a.rounds} x {a.per_round}",
     }
+    text = to_markdown(rows, header)
     write_json(a.out / "teacher_throughput.json", {"header": header, "rows": rows})
-    with atomic_path(a.out / "teacher_throughput.md") as tmp:
-        Path(tmp).write_text(to_markdown(rows, header))
-    print(to_markdown(rows, header))
+    atomic_write(a.out / "teacher_throughput.md", lambda p: Path(p).write_text(text))
+    print(text)
 
 
 if __name__ == "__main__":

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from policyprune.bench.latency import torch_threads
 from policyprune.data import MinMaxNormalizer, SequenceSampler, episode_split
 from policyprune.progress import step_bar
 
@@ -226,12 +227,8 @@ def train(
     ``max_minutes`` (a rerun then returns at once; raise the cap to continue). Runs on
     ``cfg.threads`` intra-op threads and restores the caller's setting afterwards.
     """
-    before = torch.get_num_threads()
-    torch.set_num_threads(cfg.threads)
-    try:
+    with torch_threads(cfg.threads):
         return _train(data_path, out, model_cfg, cfg, max_minutes, progress, states_path)
-    finally:
-        torch.set_num_threads(before)
 
 
 def _train(

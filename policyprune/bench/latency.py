@@ -26,7 +26,7 @@ import copy
 import os
 import statistics
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
@@ -92,6 +92,27 @@ def summarize(times_s: list[float], warmup: int, threads: int | None) -> Latency
         warmup=warmup,
         threads=threads,
     )
+
+
+@contextlib.contextmanager
+def torch_threads(threads: int | None) -> Iterator[None]:
+    """PyTorch uses ``threads`` intra-op threads inside the block (``None``: unchanged); the
+    caller's setting is back afterwards, also after an error.
+
+    >>> before = torch.get_num_threads()
+    >>> with torch_threads(1):
+    ...     torch.get_num_threads()
+    1
+    >>> torch.get_num_threads() == before
+    True
+    """
+    before = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def time_calls(
@@ -273,17 +294,7 @@ class TorchBackend(Backend):
             torch.cuda.synchronize()
 
     def threads_set(self) -> Any:
-        @contextlib.contextmanager
-        def ctx():
-            before = torch.get_num_threads()
-            if self.threads is not None:
-                torch.set_num_threads(self.threads)
-            try:
-                yield
-            finally:
-                torch.set_num_threads(before)
-
-        return ctx()
+        return torch_threads(self.threads)
 
     def effective_threads(self) -> int | None:
         return self.threads if self.threads is not None else torch.get_num_threads()
@@ -440,4 +451,5 @@ __all__ = [
     "summarize",
     "time_calls",
     "time_interleaved",
+    "torch_threads",
 ]
