@@ -29,7 +29,7 @@ from rich.table import Table
 import policyprune as pp
 from policyprune.adapters.dpt import TransformerForDiffusion
 from policyprune.distill import ConsistencyDistiller, DistillConfig
-from policyprune.schedules import DiscreteSchedule
+from policyprune.sampling.schedules import DiscreteSchedule
 
 PAPER_LOWDIM = {
     "input_dim": 2,

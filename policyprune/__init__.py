@@ -14,6 +14,7 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
+from . import _compat
 from .adapter import (
     Adapter,
     Block,
@@ -23,10 +24,22 @@ from .adapter import (
     get_adapter,
     register_adapter,
 )
-from .gates import GateSet, PruneConfig, insert_gates, remove_gates
-from .prune import PruneResult, apply_prune, finalize, load_pruned, save_pruned, selection_result
-from .scheme import plan_scheme
-from .scoring import score_blocks
+from .prune import (
+    GateSet,
+    PruneConfig,
+    PruneResult,
+    apply_prune,
+    finalize,
+    insert_gates,
+    load_pruned,
+    plan_scheme,
+    remove_gates,
+    save_pruned,
+    score_blocks,
+    selection_result,
+)
+
+_compat.install()
 
 __version__ = "0.1.0"
 
@@ -36,13 +49,15 @@ _LAZY = {
     "DistillConfig": "policyprune.distill",
     "export": "policyprune.deploy",
     "analyze": "policyprune.bench",
-    "prune_and_finetune": "policyprune.finetune",
+    "prune_and_finetune": "policyprune.prune.finetune",
 }
 
 
 def __getattr__(name: str) -> Any:
     if name in _LAZY:
         return getattr(importlib.import_module(_LAZY[name]), name)
+    if f"{__name__}.{name}" in _compat.MOVED:  # ``policyprune.prune.gates`` as an attribute
+        return _compat.warn_moved(f"{__name__}.{name}")
     raise AttributeError(f"module 'policyprune' has no attribute {name!r}")
 
 

@@ -12,7 +12,7 @@ from torch import nn
 from policyprune.adapter import Adapter, DenoiserInputs
 from policyprune.distill import ConsistencyDistiller, DistillConfig, distill
 from policyprune.sampling import ConsistencySampler
-from policyprune.schedules import DiscreteSchedule, EDMSchedule
+from policyprune.sampling.schedules import DiscreteSchedule, EDMSchedule
 
 F64 = torch.float64
 

@@ -20,7 +20,7 @@ def _worker(rank: int, world: int, init_file: str, out_dir: str) -> None:
     from policyprune import get_adapter
     from policyprune.adapters.dpt import TransformerForDiffusion
     from policyprune.distill import ConsistencyDistiller, DistillConfig
-    from policyprune.schedules import DiscreteSchedule
+    from policyprune.sampling.schedules import DiscreteSchedule
 
     torch.set_num_threads(1)
     dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)

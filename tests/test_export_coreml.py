@@ -14,7 +14,7 @@ from policyprune.deploy import coreml_unavailable_reason, export
 from policyprune.deploy.coreml import export_coreml
 from policyprune.deploy.wrap import TensorCall
 from policyprune.sampling import ConsistencySampler
-from policyprune.schedules import DiscreteSchedule
+from policyprune.sampling.schedules import DiscreteSchedule
 
 pytest.importorskip("coremltools")
 

@@ -13,7 +13,7 @@ from policyprune.deploy import ExportError, ParityError, SamplerGraph, export, e
 from policyprune.deploy.onnx import ort_session, run_session
 from policyprune.deploy.wrap import TensorCall
 from policyprune.sampling import ConsistencySampler, DDIMSampler, DDPMSampler
-from policyprune.schedules import DiscreteSchedule
+from policyprune.sampling.schedules import DiscreteSchedule
 
 
 def consistency(m, nfe):

@@ -7,8 +7,8 @@ import torch
 
 import policyprune as pp
 from conftest import tiny_dpt
-from policyprune.gates import init_logits
-from policyprune.scheme import plan_scheme
+from policyprune.prune.gates import init_logits
+from policyprune.prune.scheme import plan_scheme
 
 
 def inputs(m, batch=3, seed=0):

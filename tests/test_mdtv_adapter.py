@@ -13,8 +13,8 @@ import policyprune as pp
 from conftest import FIXTURES
 from policyprune.adapters.mdtv import MDTVAdapter
 from policyprune.adapters.mdtv.model import GCDenoiser, MDTVTransformer
-from policyprune.scheme import plan_scheme
-from policyprune.scoring import svd_residual
+from policyprune.prune.scheme import plan_scheme
+from policyprune.prune.scoring import svd_residual
 
 PAPER = FIXTURES / "mdtv" / "calvin_paper" / "case.json"
 E3D3 = {"encoder": "3:4", "decoder": "3:4"}
@@ -452,7 +452,7 @@ def test_presets_is_a_dict():
 # ---- distillation ---------------------------------------------------------------------------
 def test_distillation_loss_decreases_on_a_toy_batch():
     distill = pytest.importorskip("policyprune.distill", reason="policyprune.distill not available")
-    schedules = pytest.importorskip("policyprune.schedules", reason="policyprune.schedules missing")
+    schedules = pytest.importorskip("policyprune.sampling.schedules", reason="policyprune.sampling.schedules missing")
     teacher = tiny().eval()
     student = copy.deepcopy(teacher)
     pp.apply_prune(student, pp.selection_result(student, {"encoder": "1:2", "decoder": "1:2"}))

@@ -15,8 +15,8 @@ from conftest import FIXTURES
 from policyprune.adapters.mode import MoDEAdapter
 from policyprune.adapters.mode.adapter import routing_sigmas
 from policyprune.adapters.mode.model import GCDenoiser, MoDeDiT
-from policyprune.scheme import plan_scheme
-from policyprune.scoring import svd_residual
+from policyprune.prune.scheme import plan_scheme
+from policyprune.prune.scoring import svd_residual
 
 PAPER = FIXTURES / "mode" / "calvin_paper" / "case.json"
 ROUTING_HELPERS = ("router_probs", "expert_routing", "expert_selection_frequency")
@@ -374,7 +374,7 @@ def test_presets_is_a_dict():
 # ---- distillation ---------------------------------------------------------------------------
 def test_distillation_loss_decreases_on_a_toy_batch():
     distill = pytest.importorskip("policyprune.distill", reason="policyprune.distill not available")
-    schedules = pytest.importorskip("policyprune.schedules", reason="policyprune.schedules missing")
+    schedules = pytest.importorskip("policyprune.sampling.schedules", reason="policyprune.sampling.schedules missing")
     teacher = tiny().eval()
     student = copy.deepcopy(teacher)
     pp.apply_prune(student, pp.selection_result(student, "1:2"))

@@ -8,7 +8,7 @@ from torch import nn
 
 from policyprune.adapter import Adapter, DenoiserInputs
 from policyprune.sampling import ConsistencySampler, DDIMSampler, DDPMSampler, EDMSampler
-from policyprune.schedules import DiscreteSchedule, EDMSchedule
+from policyprune.sampling.schedules import DiscreteSchedule, EDMSchedule
 
 F64 = torch.float64
 ACTION = (3, 2)

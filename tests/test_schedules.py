@@ -8,7 +8,7 @@ from types import SimpleNamespace as NS
 import pytest
 import torch
 
-from policyprune.schedules import (
+from policyprune.sampling.schedules import (
     DiscreteSchedule,
     EDMSchedule,
     lcm_boundary_scalings,

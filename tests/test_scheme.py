@@ -7,7 +7,7 @@ import math
 import pytest
 
 from policyprune.adapter import Block, BlockGroup
-from policyprune.scheme import keep_masks, parse_runs, plan_scheme
+from policyprune.prune.scheme import keep_masks, parse_runs, plan_scheme
 
 
 def group(name: str, n: int) -> BlockGroup:

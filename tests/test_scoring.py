@@ -8,7 +8,7 @@ import torch
 
 import policyprune as pp
 from conftest import tiny_dpt
-from policyprune.scoring import normalize_scores, svd_rank, svd_residual
+from policyprune.prune.scoring import normalize_scores, svd_rank, svd_residual
 
 
 def reference_residual(w: np.ndarray, k: int) -> float:

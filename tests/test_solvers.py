@@ -7,8 +7,8 @@ import math
 import pytest
 import torch
 
-from policyprune.schedules import DiscreteSchedule, EDMSchedule
-from policyprune.solvers import (
+from policyprune.sampling.schedules import DiscreteSchedule, EDMSchedule
+from policyprune.sampling.solvers import (
     DDIMSolver,
     EulerSolver,
     HeunSolver,

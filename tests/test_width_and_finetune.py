@@ -9,7 +9,7 @@ import torch
 
 import policyprune as pp
 from conftest import tiny_dpt
-from policyprune.width import prune_mlp_width
+from policyprune.prune.width import prune_mlp_width
 
 
 def test_width_pruning_keeps_model_runnable_and_exact_when_dropped_units_are_dead():

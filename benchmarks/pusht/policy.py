@@ -28,7 +28,7 @@ from torch import nn
 from policyprune.adapters.dpt import TransformerForDiffusion
 from policyprune.atomic import atomic_path
 from policyprune.data import MinMaxNormalizer
-from policyprune.schedules import DiscreteSchedule
+from policyprune.sampling.schedules import DiscreteSchedule
 
 from .obs import ACTION_DIM, OBS_DIM
 

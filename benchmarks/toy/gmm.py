@@ -28,7 +28,7 @@ import torch
 from torch import Tensor, nn
 
 from policyprune.adapter import Adapter, Conditioning, DenoiserInputs
-from policyprune.schedules import DiscreteSchedule
+from policyprune.sampling.schedules import DiscreteSchedule
 
 MODES = torch.tensor([[-0.5, 0.5], [0.5, -0.5]])  # (2, 2)
 STD = 0.05

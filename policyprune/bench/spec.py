@@ -53,7 +53,7 @@ def default_schedule(adapter: Adapter, num_steps: int | None = None) -> Any:
     >>> default_schedule(DPTAdapter()).num_steps
     100
     """
-    from ..schedules import DiscreteSchedule, EDMSchedule
+    from ..sampling.schedules import DiscreteSchedule, EDMSchedule
 
     if adapter.time_kind == "sigma":
         return EDMSchedule.exponential(num_steps or TEACHERS["sigma"][1])
@@ -79,7 +79,7 @@ def build_sampler(
     4
     """
     from .. import sampling
-    from ..solvers import default_skip
+    from ..sampling.solvers import default_skip
 
     teacher_kind, teacher_nfe = TEACHERS[adapter.time_kind]
     kind = (kind or teacher_kind).lower()

@@ -21,7 +21,7 @@ from collections.abc import Iterator
 import torch
 from torch import nn
 
-from ..scoring import preserved_modes
+from ..prune.scoring import preserved_modes
 
 # Loggers of the exporters that print one line per skipped folding etc.
 _NOISY_LOGGERS = ("onnxscript", "torch.onnx", "torch.export", "torch._export", "coremltools")

@@ -21,7 +21,7 @@ Euler or Heun).
 Example:
     >>> from policyprune.adapters.dpt import TransformerForDiffusion
     >>> from policyprune import get_adapter
-    >>> from policyprune.schedules import DiscreteSchedule
+    >>> from policyprune.sampling.schedules import DiscreteSchedule
     >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=1,
     ...     n_head=2, n_emb=16, causal_attn=True).eval()
     >>> s = DDIMSampler(m, get_adapter(m), DiscreteSchedule.make(100), nfe=4)
@@ -36,7 +36,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from .adapter import Adapter, Conditioning, check_denoiser_output
+from ..adapter import Adapter, Conditioning, check_denoiser_output
 from .schedules import DiscreteSchedule, EDMSchedule, Schedule
 from .solvers import DDIMSolver, EulerSolver, HeunSolver, ODESolver, default_skip
 
@@ -165,7 +165,7 @@ class ConsistencySampler(Sampler):
         adapter: its adapter.
         schedule: the distillation schedule.
         nfe: network evaluations, in ``[1, num_steps / skip]``.
-        skip: the distillation skip interval (default as :func:`policyprune.solvers.default_skip`).
+        skip: the distillation skip interval (default as :func:`policyprune.sampling.solvers.default_skip`).
         sigma_data, time_scale: the boundary scalings' parameters (as in ``DistillConfig``).
 
     >>> # sampler = distiller.sampler(nfe=4); actions = sampler.sample(cond)

@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .adapter import Adapter, Block, DenoiserInputs, get_adapter, get_submodule
+from ..adapter import Adapter, Block, DenoiserInputs, get_adapter, get_submodule
 
 ScoreMethod = Literal["svd", "bi", "magnitude", "random", "first"]
 METHODS: tuple[str, ...] = ("svd", "bi", "magnitude", "random", "first")

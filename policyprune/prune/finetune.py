@@ -27,10 +27,10 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from .adapter import Adapter
+from ..adapter import Adapter
+from ..progress import step_bar
 from .gates import PruneConfig, insert_gates
-from .progress import step_bar
-from .prune import PruneResult, finalize
+from .surgery import PruneResult, finalize
 
 LossFn = Callable[[nn.Module, Any], Tensor]
 OptimizerFactory = Callable[[Any], torch.optim.Optimizer]

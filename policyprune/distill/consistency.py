@@ -44,7 +44,7 @@ Randomness (grid indices and noise) comes from a generator re-seeded on every ``
 Example:
     >>> import torch, copy
     >>> from policyprune.adapters.dpt import TransformerForDiffusion
-    >>> from policyprune.schedules import DiscreteSchedule
+    >>> from policyprune.sampling.schedules import DiscreteSchedule
     >>> teacher = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=2,
     ...     n_head=2, n_emb=16, causal_attn=True)
     >>> student = copy.deepcopy(teacher)
@@ -58,185 +58,28 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import dataclasses
 import json
 import math
 import os
 import warnings
 from collections.abc import Callable, Iterable, Iterator, Mapping
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import Tensor, nn
 
-from .adapter import Adapter, Conditioning, check_denoiser_output, get_adapter
-from .atomic import atomic_path
-from .progress import step_bar
-from .sampling import ConsistencySampler, check_kinds
-from .schedules import Schedule
-from .solvers import STOCHASTIC, default_skip, get_solver, guided
+from ..adapter import Adapter, Conditioning, check_denoiser_output, get_adapter
+from ..atomic import atomic_path
+from ..errors import is_int as _is_int
+from ..errors import is_real as _is_real
+from ..progress import step_bar
+from ..sampling import ConsistencySampler, check_kinds
+from ..sampling.schedules import Schedule
+from ..sampling.solvers import get_solver, guided
+from .config import DistillConfig
 
-LOSSES = ("l2", "huber")
-EMA_SCHEDULES = ("linear", "cosine")
 FORMAT = "policyprune.distill/1"
-
-
-def _bad(field: str, expected: str, value: Any) -> ValueError:
-    return ValueError(f"`{field}={value!r}`: expected {expected}, got {value!r}")
-
-
-def _is_int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _is_real(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
-@dataclass(frozen=True)
-class DistillConfig:
-    """Hyper-parameters of consistency distillation (validated on construction).
-
-    Args:
-        skip: solver skip interval ``k`` in schedule positions; must divide the schedule's step
-            count. ``None``: ``num_steps // 10`` when 10 divides it (DP-T: 10), else 1 (EDM).
-        solver: ``"ddim"`` (discrete) or ``"euler"`` / ``"heun"`` (EDM); ``None``: ddim / heun.
-        loss: ``"l2"`` (mean squared error) or ``"huber"`` (pseudo-Huber per sample,
-            ``sqrt(|d|^2 + c^2) - c``).
-        huber_c: pseudo-Huber ``c``; ``None``: ``0.00054 * sqrt(numel per sample)`` (iCT).
-        sigma_data: boundary scalings' ``sigma_data``; ``None``: the schedule's (0.5).
-        time_scale: boundary scalings' time scale; ``None``: 10 (LCM).
-        ema_start, ema_end: EMA decay at progress 0 and 1 (paper: 0.95 -> 0.999).
-        ema_schedule: ``"linear"`` or ``"cosine"`` ramp between them.
-        total_steps: optimizer steps of the run, warm-up included; progress =
-            (steps - warmup_steps) / (total_steps - warmup_steps) when set.
-        warmup_steps: x0 warm-up steps before distillation (module docstring); 0: none.
-        guidance_scale: classifier-free guidance weight ``w`` of the teacher, or ``None``.
-        seed: seed of the grid-index / noise draws.
-
-    >>> round(DistillConfig(skip=10).ema_decay(0.5), 6)
-    0.9745
-    >>> DistillConfig(loss="l1")
-    Traceback (most recent call last):
-    ...
-    ValueError: `loss='l1'`: expected one of ['l2', 'huber'], got 'l1'
-    """
-
-    skip: int | None = None
-    solver: str | None = None
-    loss: str = "l2"
-    huber_c: float | None = None
-    sigma_data: float | None = None
-    time_scale: float | None = None
-    ema_start: float = 0.95
-    ema_end: float = 0.999
-    ema_schedule: str = "linear"
-    total_steps: int | None = None
-    warmup_steps: int = 0
-    guidance_scale: float | None = None
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        if self.skip is not None and not (_is_int(self.skip) and self.skip >= 1):
-            raise _bad("skip", "None or an int >= 1", self.skip)
-        if self.solver is not None:
-            if not isinstance(self.solver, str):
-                raise _bad("solver", "None or a solver name", self.solver)
-            if self.solver.lower() in STOCHASTIC:
-                raise ValueError(
-                    f"`solver={self.solver!r}`: a stochastic sampler, not an ODE solver; "
-                    "expected one of ['ddim', 'euler', 'heun'], got " + repr(self.solver)
-                )
-            if self.solver not in ("ddim", "euler", "heun"):
-                raise _bad("solver", "one of ['ddim', 'euler', 'heun']", self.solver)
-        if self.loss not in LOSSES:
-            raise _bad("loss", f"one of {list(LOSSES)}", self.loss)
-        for name in ("huber_c", "sigma_data", "time_scale"):
-            v = getattr(self, name)
-            if v is not None and not (_is_real(v) and v > 0):
-                raise _bad(name, "None or a float > 0", v)
-        for name in ("ema_start", "ema_end"):
-            v = getattr(self, name)
-            if not (_is_real(v) and 0 <= v < 1):
-                raise _bad(name, "a float in [0, 1)", v)
-        if self.ema_start > self.ema_end:
-            raise ValueError(
-                f"`ema_start={self.ema_start}`: expected <= ema_end={self.ema_end}, "
-                f"got {self.ema_start}"
-            )
-        if self.ema_schedule not in EMA_SCHEDULES:
-            raise _bad("ema_schedule", f"one of {list(EMA_SCHEDULES)}", self.ema_schedule)
-        if self.total_steps is not None and not (
-            _is_int(self.total_steps) and self.total_steps >= 1
-        ):
-            raise _bad("total_steps", "None or an int >= 1", self.total_steps)
-        if not (_is_int(self.warmup_steps) and self.warmup_steps >= 0):
-            raise _bad("warmup_steps", "an int >= 0", self.warmup_steps)
-        if self.total_steps is not None and self.warmup_steps >= self.total_steps:
-            raise ValueError(
-                f"`warmup_steps={self.warmup_steps}`: expected < total_steps={self.total_steps} "
-                f"(some steps must distil), got {self.warmup_steps}"
-            )
-        if self.guidance_scale is not None and not _is_real(self.guidance_scale):
-            raise _bad("guidance_scale", "None or a finite float", self.guidance_scale)
-        if not (_is_int(self.seed) and self.seed >= 0):
-            raise _bad("seed", "an int >= 0", self.seed)
-
-    def ema_decay(self, progress: float) -> float:
-        """EMA decay ``mu`` at training progress ``p`` in [0, 1] (clipped).
-
-        >>> c = DistillConfig()
-        >>> c.ema_decay(0.0), c.ema_decay(1.0)
-        (0.95, 0.999)
-        """
-        p = min(max(float(progress), 0.0), 1.0)
-        lo, hi = self.ema_start, self.ema_end
-        if self.ema_schedule == "linear":
-            return lo + (hi - lo) * p
-        return hi - (hi - lo) * (1.0 + math.cos(math.pi * p)) / 2.0
-
-    def resolve(self, schedule: Schedule) -> DistillConfig:
-        """A copy with every ``None`` default filled in for ``schedule``; checks ``skip``.
-
-        >>> from policyprune.schedules import DiscreteSchedule
-        >>> DistillConfig(skip=7).resolve(DiscreteSchedule.make(100))
-        Traceback (most recent call last):
-        ...
-        ValueError: `skip=7`: must divide num_train_timesteps=100, got 7
-        """
-        skip = default_skip(schedule) if self.skip is None else self.skip
-        schedule.check_skip(skip)
-        solver = get_solver(self.solver, schedule).name
-        return dataclasses.replace(
-            self,
-            skip=skip,
-            solver=solver,
-            sigma_data=schedule.default_sigma_data if self.sigma_data is None else self.sigma_data,
-            time_scale=schedule.default_time_scale if self.time_scale is None else self.time_scale,
-        )
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict.
-
-        >>> DistillConfig().to_dict()["loss"]
-        'l2'
-        """
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> DistillConfig:
-        """Inverse of :meth:`to_dict`; unknown keys are an error.
-
-        >>> DistillConfig.from_dict({"skip": 5}).skip
-        5
-        """
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ValueError(f"DistillConfig: unknown fields {unknown}; expected {sorted(names)}")
-        return cls(**data)
 
 
 def unwrap(module: nn.Module) -> nn.Module:
@@ -303,7 +146,7 @@ class ConsistencyDistiller:
             wrapped in ``DistributedDataParallel`` (its forward then runs through the wrapper;
             the adapter must call ``policy(...)``, checked; DP-T's unused upstream
             ``_dummy_variable`` needs ``find_unused_parameters=True``).
-        schedule: the teacher's :class:`~policyprune.schedules.Schedule`.
+        schedule: the teacher's :class:`~policyprune.sampling.schedules.Schedule`.
         adapter: the family adapter; ``None``: looked up from the teacher.
         config: :class:`DistillConfig`.
         uncond: with ``guidance_scale``: ``uncond(cond) -> cond`` building the unconditional

@@ -1,6 +1,6 @@
 """Learnable N:M depth gates: Gumbel-softmax over each run's C(M, N) keep-masks.
 
-For every N:M run (see :mod:`policyprune.scheme`) the :class:`GateSet` holds one logit per
+For every N:M run (see :mod:`policyprune.prune.scheme`) the :class:`GateSet` holds one logit per
 keep-mask. A block's output becomes ``x + m * (block(x) - x)``: with ``m = 0`` the block is the
 identity. Gates are applied with forward hooks on the blocks the adapter names, so the user's
 model is not forked, its ``state_dict`` keys are unchanged, and :func:`remove_gates` restores it.
@@ -39,7 +39,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .adapter import Adapter, get_adapter, get_submodule
+from ..adapter import Adapter, get_adapter, get_submodule
 from .scheme import NMGroup, SchemeLike, parse_runs, plan_scheme
 from .scoring import METHODS, normalize_scores, score_blocks
 

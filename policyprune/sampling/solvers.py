@@ -14,7 +14,7 @@ grid: ``k = 10`` for DP-T's 100-step DDPM), else 1; an EDM teacher sampled in 10
 ``k = 1``: the distillation grid is the teacher's own sampling grid.
 
 Example:
-    >>> from policyprune.schedules import DiscreteSchedule
+    >>> from policyprune.sampling.schedules import DiscreteSchedule
     >>> s = DiscreteSchedule.make(100, prediction_type="sample")
     >>> x0 = torch.ones(2, 3)
     >>> xt = s.add_noise(x0, torch.zeros(2, 3), 50)

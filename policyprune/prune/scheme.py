@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from .adapter import BlockGroup
+from ..adapter import BlockGroup
 
 NM = tuple[int, int]
 SchemeLike = str | Sequence[NM] | Mapping[str, str | Sequence[NM]]

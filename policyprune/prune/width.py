@@ -26,7 +26,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .adapter import Adapter, get_adapter
+from ..adapter import Adapter, get_adapter
 
 
 def prune_mlp_width(

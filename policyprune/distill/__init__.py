@@ -1,0 +1,18 @@
+"""Stage 2, step distillation: a few-step student trained against the user's teacher.
+
+Modules: :mod:`.config` (:class:`DistillConfig`), :mod:`.consistency`
+(:class:`ConsistencyDistiller`). Schedules and ODE solvers live in :mod:`policyprune.sampling`,
+which samplers share.
+
+Example:
+    >>> from policyprune.distill import DistillConfig
+    >>> DistillConfig(skip=10).ema_start
+    0.95
+"""
+
+from __future__ import annotations
+
+from .config import DistillConfig
+from .consistency import ConsistencyDistiller, distill, unwrap
+
+__all__ = ["ConsistencyDistiller", "DistillConfig", "distill", "unwrap"]

@@ -1,0 +1,227 @@
+"""The library's validation errors and the one number checker every config and CLI flag uses.
+
+Bad input raises :class:`InvalidValue` (a ``ValueError``) or :class:`InvalidType` (a
+``TypeError``): existing ``except ValueError`` / ``except TypeError`` code keeps working, and the
+CLI maps exactly these two (and only these) to one line on stderr and exit code 2. Any other
+exception is a bug and shows as one (traceback, exit code 1).
+
+Every message names the field, what was expected and what was received::
+
+    lr: expected a finite float > 0, got nan
+
+Example:
+    >>> check_real("lr", 1e-4, low=0, low_open=True)
+    0.0001
+    >>> check_real("lr", float("nan"), low=0, low_open=True)
+    Traceback (most recent call last):
+    ...
+    policyprune.errors.InvalidValue: lr: expected a finite float > 0, got nan
+    >>> check_int("prune_steps", 2.5, low=1)
+    Traceback (most recent call last):
+    ...
+    policyprune.errors.InvalidType: prune_steps: expected an int >= 1, got float 2.5
+    >>> isinstance(InvalidValue("x", "y", 1), ValueError)
+    True
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from collections.abc import Iterable
+from typing import Any
+
+
+def _shown(value: Any) -> str:
+    return repr(value)
+
+
+class ValidationError(Exception):
+    """Mixin of the library's input errors: ``field``, ``expected`` and ``got`` are kept as
+    attributes, so callers (and tests) can read them without parsing the message."""
+
+    field: str
+    expected: str
+    got: Any
+
+    def _init(self, field: str, expected: str, got: Any, hint: str | None, message: str | None):
+        self.field, self.expected, self.got = field, expected, got
+        text = message or f"{field}: expected {expected}, got {got}"
+        return text + (f"; {hint}" if hint else "")
+
+
+class InvalidValue(ValidationError, ValueError):
+    """A value of the right type but outside what is accepted (range, choice, finiteness)."""
+
+    def __init__(
+        self,
+        field: str,
+        expected: str,
+        got: Any,
+        hint: str | None = None,
+        *,
+        message: str | None = None,
+    ) -> None:
+        ValueError.__init__(self, self._init(field, expected, got, hint, message))
+
+
+class InvalidType(ValidationError, TypeError):
+    """A value of the wrong type (a string where a number belongs, a config in the wrong slot)."""
+
+    def __init__(
+        self,
+        field: str,
+        expected: str,
+        got: Any,
+        hint: str | None = None,
+        *,
+        message: str | None = None,
+    ) -> None:
+        TypeError.__init__(self, self._init(field, expected, got, hint, message))
+
+
+def is_int(value: Any) -> bool:
+    """True for Python / numpy integers, never for ``bool``.
+
+    >>> is_int(3), is_int(True), is_int(3.0)
+    (True, False, False)
+    """
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def is_real(value: Any) -> bool:
+    """True for finite int / float values (not ``bool``, not NaN or infinity).
+
+    >>> is_real(1), is_real(float("inf")), is_real("1")
+    (True, False, False)
+    """
+    return (
+        isinstance(value, numbers.Real)
+        and not isinstance(value, bool)
+        and math.isfinite(float(value))
+    )
+
+
+def _bounds(kind: str, low, high, low_open: bool, high_open: bool) -> str:
+    parts = []
+    if low is not None:
+        parts.append(f"{'>' if low_open else '>='} {low}")
+    if high is not None:
+        parts.append(f"{'<' if high_open else '<='} {high}")
+    if low is not None and high is not None:
+        lo_b, hi_b = ("(" if low_open else "["), (")" if high_open else "]")
+        return f"{kind} in {lo_b}{low}, {high}{hi_b}"
+    return f"{kind} {' and '.join(parts)}".rstrip()
+
+
+def _in_range(v: float, low, high, low_open: bool, high_open: bool) -> bool:
+    if low is not None and (v <= low if low_open else v < low):
+        return False
+    if high is not None and (v >= high if high_open else v > high):
+        return False
+    return True
+
+
+def check_real(
+    field: str,
+    value: Any,
+    *,
+    low: float | None = None,
+    high: float | None = None,
+    low_open: bool = False,
+    high_open: bool = False,
+    optional: bool = False,
+) -> float | None:
+    """``value`` as a float when it is a finite real number inside the bounds; else a clear
+    error. ``optional=True`` lets ``None`` through.
+
+    >>> check_real("tau", 0.5, low=0, low_open=True)
+    0.5
+    >>> check_real("ema", 1.0, low=0, high=1, high_open=True)
+    Traceback (most recent call last):
+    ...
+    policyprune.errors.InvalidValue: ema: expected a finite float in [0, 1), got 1.0
+    """
+    if value is None and optional:
+        return None
+    expected = _bounds("a finite float", low, high, low_open, high_open)
+    if optional:
+        expected = "None or " + expected
+    if not isinstance(value, numbers.Real) or isinstance(value, bool):
+        raise InvalidType(field, expected, f"{type(value).__name__} {_shown(value)}")
+    v = float(value)
+    if not math.isfinite(v) or not _in_range(v, low, high, low_open, high_open):
+        raise InvalidValue(field, expected, _shown(v))
+    return v
+
+
+def check_int(
+    field: str,
+    value: Any,
+    *,
+    low: int | None = None,
+    high: int | None = None,
+    optional: bool = False,
+) -> int | None:
+    """``value`` as an int when it is an integer (not a bool, not a float) inside the bounds.
+
+    >>> check_int("steps", 3, low=1)
+    3
+    >>> check_int("steps", 0, low=1)
+    Traceback (most recent call last):
+    ...
+    policyprune.errors.InvalidValue: steps: expected an int >= 1, got 0
+    """
+    if value is None and optional:
+        return None
+    expected = _bounds("an int", low, high, False, False)
+    if optional:
+        expected = "None or " + expected
+    if not is_int(value):
+        raise InvalidType(field, expected, f"{type(value).__name__} {_shown(value)}")
+    v = int(value)
+    if not _in_range(v, low, high, False, False):
+        raise InvalidValue(field, expected, _shown(v))
+    return v
+
+
+def check_choice(field: str, value: Any, choices: Iterable[Any]) -> Any:
+    """``value`` when it is one of ``choices``.
+
+    >>> check_choice("loss", "l1", ("l2", "huber"))
+    Traceback (most recent call last):
+    ...
+    policyprune.errors.InvalidValue: loss: expected one of ['l2', 'huber'], got 'l1'
+    """
+    options = list(choices)
+    if not isinstance(value, (str, int, float, type(None))):
+        raise InvalidType(field, f"one of {options}", f"{type(value).__name__} {_shown(value)}")
+    if value not in options:
+        raise InvalidValue(field, f"one of {options}", _shown(value))
+    return value
+
+
+def check_type(field: str, value: Any, kind: type | tuple[type, ...], expected: str) -> Any:
+    """``value`` when it is an instance of ``kind``; else :class:`InvalidType`.
+
+    >>> check_type("groups", "decoder", (list, tuple), "a list of group names")
+    Traceback (most recent call last):
+    ...
+    policyprune.errors.InvalidType: groups: expected a list of group names, got str 'decoder'
+    """
+    if not isinstance(value, kind):
+        raise InvalidType(field, expected, f"{type(value).__name__} {_shown(value)}")
+    return value
+
+
+__all__ = [
+    "InvalidType",
+    "InvalidValue",
+    "ValidationError",
+    "check_choice",
+    "check_int",
+    "check_real",
+    "check_type",
+    "is_int",
+    "is_real",
+]
