@@ -39,7 +39,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..adapter import Adapter, get_adapter, get_submodule
+from ..adapter import Adapter, BlockGroup, DenoiserInputs, get_adapter, get_submodule
+from ..errors import InvalidValue, check_type
 from .scheme import NMGroup, SchemeLike, parse_runs, plan_scheme
 from .scoring import METHODS, normalize_scores, score_blocks
 
@@ -132,9 +133,21 @@ class GateSet(nn.Module):
         # Progress is state: a resumed run continues the anneal where it stopped.
         self.register_buffer("progress", torch.zeros(()))
         self._override: list[Tensor] | None = None
-        self._current: list[Tensor] | None = None  # masks of the denoiser call in flight
+        # Per run: the masks (B, M) of the pass in flight (None: draw at the run's next block)
+        # and the position of the run's block entered last. Entering a position <= that one
+        # starts a new pass through the run, so masks are redrawn per pass whichever module the
+        # model calls first (see _enter_hook).
+        self._current: list[Tensor | None] = [None] * len(self.runs)
+        self._last: list[int] = [-1] * len(self.runs)
+        self._fired: set[tuple[int, int]] = set()  # (run, position) of blocks whose hook ran
         self._handles: list[Any] = []
+        self._check_handles: list[Any] = []
+        self._checking = False
         self._policy_ref: weakref.ReferenceType[nn.Module] | None = None
+        #: The adapter the hooks were attached with (set by :meth:`attach`).
+        self.adapter: Adapter | None = None
+        #: The example inputs given to :func:`insert_gates` (``None`` when none were given).
+        self.example_inputs: DenoiserInputs | None = None
 
     # ---- schedule -------------------------------------------------------------------------
     @property
@@ -170,21 +183,28 @@ class GateSet(nn.Module):
         """Softmax over masks of ``logits * scaling / tau`` at the current progress."""
         return [torch.softmax(lg.detach() * self.scaling / self.tau, dim=0) for lg in self.logits]
 
+    def draw_run(self, i: int, batch: int) -> Tensor:
+        """Per-sample block masks (B, M) of run ``i`` for one pass: the forced masks, a
+        Gumbel-softmax draw (training) or the argmax mask (eval).
+
+        Runs are drawn independently, so drawing them one at a time (as the hooks do, each at
+        its run's first block) has the same distribution as drawing them together.
+        """
+        if self._override is not None:
+            return self._override[i].expand(batch, -1)
+        logit = self.logits[i]
+        table = self.mask_table(i).to(logit.dtype)  # (C, M)
+        if self.training:
+            scaled = (logit * self.scaling).expand(batch, -1)  # (B, C)
+            onehot = F.gumbel_softmax(scaled, tau=self.tau, hard=True)  # (B, C)
+        else:
+            onehot = F.one_hot(logit.detach().argmax(), table.shape[0]).to(table.dtype)
+            onehot = onehot.expand(batch, -1)  # (B, C)
+        return onehot @ table  # (B, M), straight-through gradient to the logits
+
     def sample_masks(self, batch: int) -> list[Tensor]:
         """Per-sample block masks (B, M) of every run for one denoiser call."""
-        if self._override is not None:
-            return [m.expand(batch, -1) for m in self._override]
-        out = []
-        for i, logit in enumerate(self.logits):
-            table = self.mask_table(i).to(logit.dtype)  # (C, M)
-            if self.training:
-                scaled = (logit * self.scaling).expand(batch, -1)  # (B, C)
-                onehot = F.gumbel_softmax(scaled, tau=self.tau, hard=True)  # (B, C)
-            else:
-                onehot = F.one_hot(logit.detach().argmax(), table.shape[0]).to(table.dtype)
-                onehot = onehot.expand(batch, -1)  # (B, C)
-            out.append(onehot @ table)  # (B, M), straight-through gradient to the logits
-        return out
+        return [self.draw_run(i, batch) for i in range(len(self.runs))]
 
     @contextmanager
     def forced(self, masks: str | Sequence[Tensor | Sequence[float]]) -> Iterator[None]:
@@ -203,45 +223,145 @@ class GateSet(nn.Module):
                         f"mask for {run.key}: expected shape ({run.m},), got {tuple(m.shape)}"
                     )
         previous, self._override = self._override, forced
+        self._reset_passes()  # the next block uses the forced masks, not a draw in flight
         try:
             yield
         finally:
             self._override = previous
+            self._reset_passes()
 
     # ---- hooks ----------------------------------------------------------------------------
-    def _begin_call(self, *_: Any) -> None:
-        self._current = None
+    def _reset_passes(self, *_: Any) -> None:
+        # Every run draws afresh at its next block (called when the denoiser module is entered).
+        self._current = [None] * len(self.runs)
+        self._last = [-1] * len(self.runs)
 
-    def _gate_hook(self, run_index: int, position: int, adapter: Adapter):
+    def _enter_hook(self, run_index: int, position: int):
+        # The redraw does not hang on the denoiser module's forward (upstream MoDE's loss calls
+        # `inner_model` directly, pi0 calls `expert.model.forward(...)`): re-entering a run at or
+        # before its last position means a new pass through it, so its masks are drawn again.
+        def hook(module: nn.Module, args: tuple) -> None:
+            self._fired.add((run_index, position))
+            if position <= self._last[run_index]:
+                self._current[run_index] = None
+            self._last[run_index] = position
+
+        return hook
+
+    def _gate_hook(self, run_index: int, position: int, adapter: Adapter, path: str):
         def hook(module: nn.Module, args: tuple, kwargs: dict, out: Any) -> Any:
             x = adapter.block_identity(args, kwargs)
-            if self._current is None or self._current[0].shape[0] != x.shape[0]:
-                self._current = self.sample_masks(x.shape[0])
-            m = self._current[run_index][:, position].to(x.device)  # (B,)
+            y = out[0] if isinstance(out, tuple) else out
+            if isinstance(x, Tensor) and isinstance(y, Tensor) and y.shape != x.shape:
+                raise InvalidValue(
+                    path,
+                    "a block whose output has its input's shape (a gated block is bypassed by "
+                    "returning its input)",
+                    f"input {tuple(x.shape)} -> output {tuple(y.shape)}",
+                    "gate only blocks that map the residual stream to itself",
+                )
+            masks = self._current[run_index]
+            if masks is None or masks.shape[0] != x.shape[0]:
+                masks = self._current[run_index] = self.draw_run(run_index, x.shape[0])
+            m = masks[:, position].to(x.device)  # (B,)
             if isinstance(out, tuple):
-                return (adapter.apply_block_mask(x, out[0], m), *out[1:])
+                return (adapter.apply_block_mask(x, y, m), *out[1:])
             return adapter.apply_block_mask(x, out, m)
 
         return hook
 
-    def attach(self, policy: nn.Module, adapter: Adapter) -> None:
-        """Register the hooks on ``policy``'s blocks (called by :func:`insert_gates`)."""
+    def gated_paths(self) -> list[str]:
+        """Module paths of the gated blocks, run by run."""
+        return [self.block_paths[(run.group, idx)] for run in self.runs for idx in run.indices]
+
+    def check_blocks_called(self, policy: nn.Module, during: str) -> None:
+        """Raise when a gated block's hooks did not fire since the last reset of the record.
+
+        A forward that never calls a block's own ``__call__`` (a fused layer loop calling the
+        blocks' submodules, or ``block.forward(...)`` called directly) would make gating it a
+        silent no-op.
+        """
+        missing = [
+            self.block_paths[(run.group, idx)]
+            for i, run in enumerate(self.runs)
+            for pos, idx in enumerate(run.indices)
+            if (i, pos) not in self._fired
+        ]
+        if not missing:
+            return
+        name = type(policy).__name__
+        raise InvalidValue(
+            "policy",
+            "a model whose forward calls every gated block through the block's own __call__",
+            f"{during} ran without calling {missing}",
+            message=(
+                f"policy: gating {name}'s blocks would have no effect: {during} ran without "
+                f"calling {missing} (their forward hooks did not fire: the model calls the "
+                "blocks' submodules or `.forward` directly, e.g. a fused layer loop). Gates act "
+                "through forward hooks on the blocks the adapter names: point the adapter's "
+                "block_groups at modules the forward calls, or pass check=False to "
+                "insert_gates if these blocks are skipped on purpose"
+            ),
+        )
+
+    def _arm_call_check(self, policy: nn.Module) -> None:
+        # The first training-mode call of the policy checks that every gated block ran. Each
+        # DDP rank runs the same model code, so every rank decides alike without a collective.
+        def pre(module: nn.Module, args: tuple) -> None:
+            if module.training:
+                self._fired.clear()
+                self._checking = True
+
+        def post(module: nn.Module, args: tuple, out: Any) -> None:
+            if not self._checking:
+                return
+            self._checking = False
+            self.check_blocks_called(
+                policy, f"the first training-mode forward of {type(policy).__name__}"
+            )
+            for h in self._check_handles:  # passed: the check costs nothing from here on
+                h.remove()
+            self._check_handles.clear()
+
+        self._check_handles += [
+            policy.register_forward_pre_hook(pre),
+            policy.register_forward_hook(post),
+        ]
+
+    def attach(
+        self, policy: nn.Module, adapter: Adapter, *, check_first_training_call: bool = False
+    ) -> None:
+        """Register the hooks on ``policy``'s blocks (called by :func:`insert_gates`).
+
+        Masks are redrawn at each call of ``adapter.denoiser_module(policy)`` and whenever a
+        run's blocks are entered again (a new pass), so a model that bypasses the denoiser
+        module's ``__call__`` still gets fresh masks per pass.
+        """
         self._policy_ref = weakref.ref(policy)
+        self.adapter = adapter
         denoiser = adapter.denoiser_module(policy)
-        self._handles.append(denoiser.register_forward_pre_hook(self._begin_call))
+        self._handles.append(denoiser.register_forward_pre_hook(self._reset_passes))
         for i, run in enumerate(self.runs):
             for pos, idx in enumerate(run.indices):
-                block = get_submodule(policy, self.block_paths[(run.group, idx)])
+                path = self.block_paths[(run.group, idx)]
+                block = get_submodule(policy, path)
+                self._handles.append(block.register_forward_pre_hook(self._enter_hook(i, pos)))
                 self._handles.append(
-                    block.register_forward_hook(self._gate_hook(i, pos, adapter), with_kwargs=True)
+                    block.register_forward_hook(
+                        self._gate_hook(i, pos, adapter, path), with_kwargs=True
+                    )
                 )
+        if check_first_training_call:
+            self._arm_call_check(policy)
 
     def detach_hooks(self) -> None:
         """Remove every hook this gate set registered."""
-        for h in self._handles:
+        for h in [*self._handles, *self._check_handles]:
             h.remove()
         self._handles.clear()
-        self._current = None
+        self._check_handles.clear()
+        self._checking = False
+        self._reset_passes()
 
     # ---- optimisation ---------------------------------------------------------------------
     def param_groups(
@@ -283,16 +403,95 @@ def init_logits(
     return logits
 
 
+def check_uniform_blocks(policy: nn.Module, groups: Sequence[BlockGroup]) -> None:
+    """Raise naming the blocks and shapes when the blocks of one group differ in width.
+
+    A gated block is bypassed by returning its input, so every block of a group must map the
+    residual stream to itself; same-class blocks whose widths change (``Linear(32, 64)`` then
+    ``Linear(64, 64)``) cannot be gated. Parameters of the same name are compared.
+
+    >>> from policyprune.adapter import Block, BlockGroup
+    >>> m = nn.Module()
+    >>> m.blocks = nn.ModuleList([nn.Linear(8, 8), nn.Linear(8, 16)])
+    >>> g = BlockGroup("blocks", "blocks", (Block("blocks.0", 0), Block("blocks.1", 1)))
+    >>> check_uniform_blocks(m, [g])  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    policyprune.errors.InvalidValue: block group 'blocks': expected blocks of one width ...
+    """
+    for group in groups:
+        shapes: dict[str, dict[str, tuple[int, ...]]] = {}  # parameter name -> block -> shape
+        for block in group.blocks:
+            for name, param in get_submodule(policy, block.path).named_parameters():
+                shapes.setdefault(name, {})[block.path] = tuple(param.shape)
+        for name, by_block in shapes.items():
+            if len(set(by_block.values())) > 1:
+                listing = ", ".join(f"{path} {list(shape)}" for path, shape in by_block.items())
+                raise InvalidValue(
+                    f"block group {group.name!r}",
+                    "blocks of one width (a gated block is bypassed by returning its input, so "
+                    "each block must map the residual stream to itself)",
+                    f"parameter {name!r} shaped {listing}",
+                    "gate only the blocks of one width (PruneConfig(groups=...)) or write an "
+                    "adapter whose block_groups split the stack where the width changes",
+                )
+
+
+def _known_inputs(adapter: Adapter, policy: nn.Module) -> DenoiserInputs | None:
+    # The adapter's example inputs, or None when it cannot build them (the generic fallback).
+    try:
+        with torch.random.fork_rng(devices=[]):
+            return adapter.example_inputs(
+                policy, batch=1, generator=torch.Generator().manual_seed(0)
+            )
+    except NotImplementedError:
+        return None
+
+
+def _check_forward(
+    policy: nn.Module, adapter: Adapter, gates: GateSet, inputs: DenoiserInputs
+) -> None:
+    # One eval-mode, no-grad denoiser call with every block kept: the hooks of every gated
+    # block must fire. Modes and the caller's RNG are restored, so nothing observable changes.
+    modes = {m: m.training for m in policy.modules()}
+    gates._fired.clear()
+    try:
+        policy.eval()
+        with torch.no_grad(), torch.random.fork_rng(devices=[]), gates.forced("all"):
+            adapter.denoise(policy, inputs.sample, inputs.t, inputs.cond)
+    finally:
+        for module, training in modes.items():
+            module.training = training
+        gates._reset_passes()
+    gates.check_blocks_called(policy, f"a forward of {type(policy).__name__} on example inputs")
+
+
 def insert_gates(
     policy: nn.Module,
     config: PruneConfig,
     adapter: Adapter | str | None = None,
     scores: Mapping[str, float] | None = None,
+    *,
+    example_inputs: DenoiserInputs | None = None,
+    check: bool = True,
 ) -> GateSet:
     """Attach a :class:`GateSet` to ``policy`` (as ``policy.prune_gates``) and return it.
 
     Scores default to ``score_blocks(policy, adapter, config.score_method)``; unknown block
-    paths in a given ``scores`` are an error.
+    paths in a given ``scores`` are an error. Blocks of one group must share their widths
+    (:func:`check_uniform_blocks`).
+
+    With ``check`` (the default), gating is verified to reach the blocks: when inputs are known
+    (``example_inputs``, else the adapter's own) one eval-mode forward runs now and raises if a
+    gated block's hooks did not fire (a forward that calls the blocks' submodules or
+    ``.forward`` directly would make gating a silent no-op); the first training-mode call of
+    ``policy`` checks the same again. On any error the policy is left without gates.
+
+    Args:
+        example_inputs: one denoiser call's inputs (:class:`policyprune.DenoiserInputs`), for
+            models whose adapter cannot build them (the generic fallback); kept as
+            ``gates.example_inputs``.
+        check: set False to skip the forward checks (blocks skipped on purpose, LayerDrop).
 
     >>> from policyprune.adapters.dpt import TransformerForDiffusion
     >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=4,
@@ -303,6 +502,11 @@ def insert_gates(
     """
     if not isinstance(config, PruneConfig):
         raise TypeError(f"config: expected a PruneConfig, got {type(config).__name__}")
+    if example_inputs is not None:
+        check_type(
+            "example_inputs", example_inputs, DenoiserInputs, "a policyprune.DenoiserInputs or None"
+        )
+    check_type("check", check, bool, "True or False")
     if isinstance(getattr(policy, GATES_ATTR, None), GateSet):
         raise ValueError(
             f"{type(policy).__name__} already has gates (policy.{GATES_ATTR}); call "
@@ -311,13 +515,15 @@ def insert_gates(
     adapter = adapter if isinstance(adapter, Adapter) else get_adapter(adapter or policy)
     groups = adapter.block_groups(policy)
     runs = plan_scheme(config.scheme, groups, config.groups)
+    gated = {r.group for r in runs}
+    check_uniform_blocks(policy, [g for g in groups if g.name in gated])
     paths = {(g.name, b.index): b.path for g in groups for b in g.blocks}
     if scores is None:
         scores = score_blocks(
             policy,
             adapter,
             config.score_method,
-            groups=sorted({r.group for r in runs}),
+            groups=sorted(gated),
             **dict(config.score_kwargs),
         )
     else:
@@ -328,11 +534,22 @@ def insert_gates(
                 f"{sorted(paths.values())}"
             )
     gates = GateSet(runs, paths, init_logits(runs, paths, scores), config, adapter.name, scores)
+    gates.example_inputs = example_inputs
     device = next(iter(policy.parameters()), torch.zeros(())).device
     gates.to(device)
     gates.train(policy.training)
     policy.add_module(GATES_ATTR, gates)
-    gates.attach(policy, adapter)
+    gates.attach(policy, adapter, check_first_training_call=check)
+    if check:
+        try:
+            inputs = (
+                example_inputs if example_inputs is not None else _known_inputs(adapter, policy)
+            )
+            if inputs is not None:
+                _check_forward(policy, adapter, gates, inputs)
+        except BaseException:
+            remove_gates(policy)  # an error leaves the policy as it was
+            raise
     return gates
 
 
