@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import json
 import math
 
 import pytest
@@ -114,7 +115,7 @@ def _distiller(config=None, depth=3, **kw):
     [
         ({"skip": 0}, r"`skip=0`: expected None or an int >= 1, got 0"),
         ({"solver": "ddpm"}, r"`solver='ddpm'`: a stochastic sampler, not an ODE solver"),
-        ({"solver": "rk4"}, r"`solver='rk4'`: expected one of \['ddim', 'euler', 'heun'\]"),
+        ({"solver": "rk4"}, r"`solver='rk4'`: expected one of \['ddim', 'dpmpp_2m', 'euler'"),
         ({"loss": "l1"}, r"`loss='l1'`: expected one of \['l2', 'huber'\], got 'l1'"),
         ({"huber_c": -1.0}, r"`huber_c=-1.0`: expected None or a float > 0, got -1.0"),
         ({"ema_end": 1.0}, r"`ema_end=1.0`: expected a float in \[0, 1\), got 1.0"),
@@ -394,9 +395,9 @@ def test_resume_is_bit_identical(tmp_path, warmup_steps):
 
     first, opt_first = fresh()
     _train(first, opt_first, 3, 0)
-    path = tmp_path / "ckpt" / "distill.safetensors"
+    path = tmp_path / "ckpt" / "distill"
     first.save(path, opt_first)
-    assert [p.name for p in path.parent.iterdir()] == ["distill.safetensors"]  # no temp left
+    assert [p.name for p in path.parent.iterdir()] == ["distill"]  # no temp left
 
     resumed, opt_resumed = fresh()
     resumed.load(path, opt_resumed)
@@ -409,24 +410,26 @@ def test_resume_is_bit_identical(tmp_path, warmup_steps):
 
 def test_save_format_and_errors(tmp_path):
     from safetensors import safe_open
-    from safetensors.torch import save_file
 
     d = _distiller(skip=5)
-    path = tmp_path / "d.safetensors"
+    path = tmp_path / "d"
     d.save(path)
-    with safe_open(str(path), framework="pt") as f:
-        meta = f.metadata()
+    state = json.loads((path / "state.json").read_text())
+    assert state["format"] == "policyprune.checkpoint/1" and state["rng"] is None
+    assert state["objects"]["distiller"]["meta"]["config"]["skip"] == 5
+    with safe_open(str(path / "tensors.safetensors"), framework="pt") as f:
         keys = set(f.keys())
-    assert meta["format"] == "policyprune.distill/1" and '"skip": 5' in meta["meta"]
-    assert "student.head.weight" in keys and "target.head.weight" in keys
-    with pytest.raises(ValueError, match="holds no optimizer state"):
+    assert "distiller/student/head.weight" in keys and "distiller/target/head.weight" in keys
+    with pytest.raises(ValueError, match=r"states for \['optimizer'\].*saved without them"):
         d.load(path, torch.optim.SGD(d.student.parameters(), lr=0.1))
-    save_file({"x": torch.zeros(1)}, str(tmp_path / "other.safetensors"))
-    with pytest.raises(ValueError, match="expected a 'policyprune.distill/1' safetensors file"):
-        d.load(tmp_path / "other.safetensors")
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "state.json").write_text('{"format": "x"}')
+    (tmp_path / "other" / "tensors.safetensors").write_bytes(b"")
+    with pytest.raises(ValueError, match="format 'policyprune.checkpoint/1'"):
+        d.load(tmp_path / "other")
     other = _distiller(skip=10)
     with pytest.warns(UserWarning, match=r"different config \(fields \['skip'\]\)"):
-        other.load_state_dict(d.state_dict())
+        other.load(path)
 
 
 def test_driver_and_sampler(tmp_path):
@@ -439,12 +442,12 @@ def test_driver_and_sampler(tmp_path):
         3,
         opt,
         progress=True,
-        checkpoint=tmp_path / "c.safetensors",
+        checkpoint=tmp_path / "c",
         checkpoint_every=2,
         callback=lambda step, loss: seen.append(step),
     )
     assert len(losses) == 3 and seen == [1, 2, 3] and d.step == 3
-    assert (tmp_path / "c.safetensors").exists()
+    assert (tmp_path / "c" / "state.json").exists()
     with pytest.raises(ValueError, match="batches: ran out"):
         distill(d, (b for b in [_batch()]), 2, opt, progress=False)
     s = d.sampler(4)

@@ -66,7 +66,7 @@ def test_prune_and_finetune_driver():
         pp.prune_and_finetune(
             tiny_dpt(4),
             loss_fn,
-            [next(batches)],
+            iter([next(batches)]),
             pp.PruneConfig(scheme="2:4"),
             prune_steps=3,
             progress=False,

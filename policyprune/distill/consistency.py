@@ -58,25 +58,24 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import json
 import math
 import os
 import warnings
 from collections.abc import Callable, Iterable, Iterator, Mapping
-from pathlib import Path
 from typing import Any
 
 import torch
 from torch import Tensor, nn
 
 from ..adapter import Adapter, Conditioning, check_denoiser_output, get_adapter
-from ..atomic import atomic_path
+from ..checkpoint import load_state, read_extra, save_state
+from ..errors import InvalidType, InvalidValue
 from ..errors import is_int as _is_int
 from ..errors import is_real as _is_real
-from ..progress import step_bar
 from ..sampling import ConsistencySampler, check_kinds
 from ..sampling.schedules import Schedule
 from ..sampling.solvers import get_solver, guided
+from ..train import fit, resume_path
 from .config import DistillConfig
 
 FORMAT = "policyprune.distill/1"
@@ -137,6 +136,120 @@ def _mix_seed(seed: int, rank: int, count: int) -> int:
     return h % (1 << 63)
 
 
+def noise_levels(schedule: Schedule, positions: list[int]) -> list[float]:
+    """The EDM-equivalent noise level ``sigma = b / a`` of ``x = a x0 + b eps`` at each
+    position (DDPM: ``sqrt((1 - abar) / abar)``; EDM: sigma itself; 0 at the clean position).
+
+    >>> from policyprune.sampling.schedules import EDMSchedule
+    >>> noise_levels(EDMSchedule([0.5, 2.0]), [0, 1, 2])
+    [0.0, 0.5, 2.0]
+    """
+    out = []
+    for n in positions:
+        a, b = schedule.noise_values(n)
+        out.append(b / a)
+    return out
+
+
+def interval_distribution(
+    schedule: Schedule, grid: list[int], config: DistillConfig
+) -> tuple[Tensor, Tensor]:
+    """``(probs, weights)`` (J,) float64 of the ``J = len(grid) - 1`` grid intervals.
+
+    ``probs``: uniform, or (``interval_sampling="lognormal"``) the mass a lognormal
+    ``log sigma ~ N(mean, std^2)`` puts on ``[sigma_j, sigma_{j+1}]`` (renormalised over the
+    grid). ``weights``: 1, or (``loss_weighting="inverse_dt"``) ``1 / (sigma_{j+1} - sigma_j)``
+    scaled so that ``sum(probs * weights) = 1`` (the loss keeps its scale).
+
+    >>> from policyprune.sampling.schedules import EDMSchedule
+    >>> p, w = interval_distribution(EDMSchedule([0.5, 2.0]), [0, 1, 2],
+    ...     DistillConfig(loss_weighting="inverse_dt"))
+    >>> p.tolist(), w.tolist()
+    ([0.5, 0.5], [1.5, 0.5])
+    """
+    sig = torch.tensor(noise_levels(schedule, grid), dtype=torch.float64)  # (J + 1,)
+    j = len(grid) - 1
+    if config.interval_sampling == "uniform":
+        probs = torch.full((j,), 1.0 / j, dtype=torch.float64)
+    else:
+        normal = torch.distributions.Normal(
+            torch.tensor(config.lognormal_mean, dtype=torch.float64),
+            torch.tensor(config.lognormal_std, dtype=torch.float64),
+        )
+        logs = torch.where(sig > 0, sig.clamp(min=1e-300).log(), torch.full_like(sig, -math.inf))
+        cdf = normal.cdf(logs)  # (J + 1,), 0 at the clean position
+        mass = (cdf[1:] - cdf[:-1]).clamp(min=0)
+        if not float(mass.sum()) > 0:
+            raise ValueError(
+                f"interval_sampling='lognormal': the lognormal (mean {config.lognormal_mean}, "
+                f"std {config.lognormal_std}) puts no mass on the grid's noise levels "
+                f"[{float(sig[1]):.3g}, {float(sig[-1]):.3g}]"
+            )
+        probs = mass / mass.sum()
+    if config.loss_weighting == "uniform":
+        weights = torch.ones(j, dtype=torch.float64)
+    else:
+        weights = 1.0 / (sig[1:] - sig[:-1])
+        weights = weights / (probs * weights).sum()
+    return probs, weights
+
+
+def _to(value: Any, device: torch.device) -> Any:
+    if isinstance(value, Tensor):
+        return value.to(device)
+    if isinstance(value, Mapping):
+        return {k: _to(v, device) for k, v in value.items()}
+    return value
+
+
+def check_same_io(adapter: Adapter, teacher: nn.Module, student: nn.Module) -> None:
+    """Refuse a student whose inputs or outputs differ from the teacher's (action dim, horizon):
+    one forward of both on the adapter's example inputs (batch 1, eval mode, no grad; the
+    global RNG is restored), instead of an error from inside the model at the first loss.
+
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> make = lambda out: TransformerForDiffusion(2, out, horizon=8, n_obs_steps=2,
+    ...     cond_dim=4, n_layer=2, n_head=2, n_emb=16, causal_attn=True)
+    >>> check_same_io(get_adapter(make(2)), make(2), make(3))
+    Traceback (most recent call last):
+    ...
+    policyprune.errors.InvalidValue: student: expected outputs of the teacher's shape (1, 8, 2), got (1, 8, 3); teacher and student must share action dim and horizon
+    """
+    hint = "teacher and student must share action dim and horizon"
+    devices = {p.device for m in (teacher, student) for p in m.parameters()}
+    cuda = [d.index or 0 for d in devices if d.type == "cuda"]
+    device = next((p.device for p in student.parameters()), torch.device("cpu"))
+    with torch.random.fork_rng(devices=cuda), torch.no_grad():
+        try:
+            inputs = adapter.example_inputs(teacher, 1)
+        except NotImplementedError:  # an adapter without example inputs: checked at first loss
+            return
+        with _eval_mode(teacher), _eval_mode(student):
+            t_out = adapter.denoise(teacher, inputs.sample, inputs.t, inputs.cond)
+            try:
+                s_out = adapter.denoise(
+                    student,
+                    _to(inputs.sample, device),
+                    _to(inputs.t, device),
+                    _to(inputs.cond, device),
+                )
+            except (RuntimeError, ValueError, TypeError, IndexError) as err:
+                first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+                raise InvalidValue(
+                    "student",
+                    f"a network taking the teacher's inputs (sample {tuple(inputs.sample.shape)})",
+                    f"{type(err).__name__}: {first}",
+                    hint,
+                ) from None
+    if tuple(s_out.shape) != tuple(t_out.shape):
+        raise InvalidValue(
+            "student",
+            f"outputs of the teacher's shape {tuple(t_out.shape)}",
+            str(tuple(s_out.shape)),
+            hint,
+        )
+
+
 class ConsistencyDistiller:
     """Consistency distillation of ``student`` from ``teacher`` (see the module docstring).
 
@@ -172,6 +285,12 @@ class ConsistencyDistiller:
         *,
         uncond: Callable[[Conditioning], Conditioning] | None = None,
     ) -> None:
+        if isinstance(adapter, DistillConfig):  # the 4th positional slot is the adapter
+            raise InvalidType(
+                "adapter", "an Adapter or None", "a DistillConfig", "pass it as config=..."
+            )
+        if adapter is not None and not isinstance(adapter, Adapter):
+            raise InvalidType("adapter", "an Adapter or None", type(adapter).__name__)
         config = DistillConfig() if config is None else config
         if not isinstance(config, DistillConfig):
             raise TypeError(f"config: expected a DistillConfig, got {type(config).__name__}")
@@ -184,6 +303,7 @@ class ConsistencyDistiller:
             )
         self.adapter = get_adapter(teacher) if adapter is None else adapter
         check_kinds(self.adapter, schedule)
+        check_same_io(self.adapter, teacher, unwrap(student))
         if config.guidance_scale is not None and uncond is None:
             raise ValueError(
                 f"uncond: expected a callable building the unconditional cond when "
@@ -195,8 +315,12 @@ class ConsistencyDistiller:
         self.student = student
         self.schedule = schedule
         self.uncond = uncond
-        self.solver = get_solver(self.config.solver, schedule)
+        self.solver = get_solver(self.config.solver, schedule, clipped_eps=self.config.clipped_eps)
         self.grid = schedule.grid(self.config.skip)
+        # (J,) probability and loss weight of each grid interval grid[j] -> grid[j + 1]
+        self.interval_probs, self.interval_weights = interval_distribution(
+            schedule, self.grid, self.config
+        )
         self.target = copy.deepcopy(unwrap(student))
         self.target.requires_grad_(False)
         self.target.eval()
@@ -266,6 +390,8 @@ class ConsistencyDistiller:
                 "in the adapter"
             )
         check_denoiser_output(x, raw, who)
+        if self.config.parameterization == "epsilon":
+            raw = self.eps_to_x0(raw, x, n)  # (B, ...)
         sigma_data = float(self.config.sigma_data)  # type: ignore[arg-type]
         c_skip, c_out = self.schedule.boundary_scalings(
             n.to(x.device), sigma_data, self.config.time_scale, dtype=x.dtype
@@ -273,6 +399,16 @@ class ConsistencyDistiller:
         shape = (-1,) + (1,) * (x.ndim - 1)
         c_skip, c_out = c_skip.reshape(shape), c_out.reshape(shape)  # (B, 1, ..) each
         return c_skip * x + c_out * raw  # (B, ...)
+
+    def eps_to_x0(self, eps: Tensor, x: Tensor, n: Tensor) -> Tensor:
+        """``parameterization="epsilon"``: the x0 of an epsilon output at (B,) positions ``n``,
+        ``clip((x - sqrt(1 - abar) eps) / max(sqrt(abar), eps_alpha_min))`` with the teacher's
+        clipping; position 0 (never used: ``c_out = 0``) maps to ``x``."""
+        schedule = self.schedule
+        a, b = schedule._noise_coeffs(n.to(x.device), x)  # (B, 1, ..) each
+        if self.config.eps_alpha_min is not None:
+            a = a.clamp(min=self.config.eps_alpha_min)
+        return schedule.clip((x - b * eps) / a)  # type: ignore[attr-defined]
 
     def _teacher_denoiser(self, cond: Conditioning) -> Callable[[Tensor, Any], Tensor]:
         def make(prepared: Conditioning) -> Callable[[Tensor, Any], Tensor]:
@@ -310,12 +446,22 @@ class ConsistencyDistiller:
         pred = self.consistency(self.student, x_up, n_up, cond, "student")  # (B, ...)
         with torch.no_grad():
             with _eval_mode(self.teacher):
-                x_hat = self.solver.step(
-                    self._teacher_denoiser(cond), self.schedule, x_up, n_up, n
+                x_hat = self.solver.solve(
+                    self._teacher_denoiser(cond), self.schedule, x_up, self._teacher_path(n, n_up)
                 )  # (B, ...)
             self.target.eval()
             target = self.consistency(self.target, x_hat, n, cond, "target")  # (B, ...)
-        return self.distance(pred, target)
+        weight = None
+        if self.config.loss_weighting != "uniform":
+            weight = self.interval_weights.to(pred.device, pred.dtype)[n // self.skip]  # (B,)
+        return self.distance(pred, target, weight)
+
+    def _teacher_path(self, n: Tensor, n_up: Tensor) -> list[Tensor]:
+        """Positions the teacher steps through from ``n_up`` to ``n``: ``teacher_substeps``
+        equal steps (one step by default)."""
+        s = self.config.teacher_substeps
+        h = self.skip // s
+        return [n_up - i * h for i in range(s)] + [n]
 
     def warmup_loss(self, batch: Mapping[str, Any]) -> Tensor:
         """x0 warm-up loss: mean squared error of ``f_student(x_n, n)`` to the clean action.
@@ -344,21 +490,29 @@ class ConsistencyDistiller:
             raise TypeError(f"batch['cond']: expected a dict, got {type(cond).__name__}")
         b, k = x0.shape[0], self.skip
         gen = self._generator(x0.device)
-        j = torch.randint(0, len(self.grid) - 1, (b,), generator=gen, device=x0.device)  # (B,)
+        if self.config.interval_sampling == "uniform":
+            j = torch.randint(0, len(self.grid) - 1, (b,), generator=gen, device=x0.device)
+        else:
+            probs = self.interval_probs.to(x0.device)
+            j = torch.multinomial(probs, b, replacement=True, generator=gen)  # (B,)
         n, n_up = j * k, (j + 1) * k  # (B,) positions
         noise = torch.randn(x0.shape, generator=gen, device=x0.device, dtype=x0.dtype)
         x_up = self.schedule.add_noise(x0, noise, n_up)  # (B, ...)
         return x0, cond, n, n_up, x_up
 
-    def distance(self, pred: Tensor, target: Tensor) -> Tensor:
-        """The configured distance, averaged over the batch (a scalar)."""
+    def distance(self, pred: Tensor, target: Tensor, weight: Tensor | None = None) -> Tensor:
+        """The configured distance, averaged over the batch (a scalar); ``weight`` (B,)
+        weights each example (``loss_weighting``)."""
         diff = (pred - target.detach()).flatten(1)  # (B, D)
         if self.config.loss == "l2":
-            return diff.pow(2).mean()
+            if weight is None:
+                return diff.pow(2).mean()
+            return (diff.pow(2).mean(1) * weight).mean()
         c = self.config.huber_c
         if c is None:
             c = 0.00054 * math.sqrt(diff.shape[1])
-        return (torch.sqrt(diff.pow(2).sum(1) + c * c) - c).mean()
+        per = torch.sqrt(diff.pow(2).sum(1) + c * c) - c  # (B,)
+        return (per if weight is None else per * weight).mean()
 
     # ---- EMA -----------------------------------------------------------------------------------
     @torch.no_grad()
@@ -382,10 +536,21 @@ class ConsistencyDistiller:
         return mu
 
     # ---- sampling ----------------------------------------------------------------------------
-    def sampler(self, nfe: int, use_target: bool = True) -> ConsistencySampler:
+    def sampler(
+        self,
+        nfe: int | None = None,
+        use_target: bool = True,
+        *,
+        positions: list[int] | None = None,
+        noise_scale: float = 1.0,
+    ) -> ConsistencySampler:
         """A :class:`~policyprune.sampling.ConsistencySampler` on the EMA target (or student).
 
-        >>> # d.sampler(nfe=4).sample({"cond": cond})
+        ``positions``: explicit start and re-noise positions (strictly decreasing schedule
+        positions; default: ``nfe`` evenly spread points of the training grid);
+        ``noise_scale``: factor on the initial noise. The student's parameterization is kept.
+
+        >>> # d.sampler(nfe=4).sample({"cond": cond}); d.sampler(positions=[100, 60, 20])
         """
         policy = self.target if use_target else self.student_module
         return ConsistencySampler(
@@ -396,6 +561,10 @@ class ConsistencyDistiller:
             skip=self.skip,
             sigma_data=self.config.sigma_data,
             time_scale=self.config.time_scale,
+            positions=positions,
+            noise_scale=noise_scale,
+            parameterization=self.config.parameterization,
+            eps_alpha_min=self.config.eps_alpha_min,
         )
 
     # ---- state -------------------------------------------------------------------------------
@@ -439,124 +608,31 @@ class ConsistencyDistiller:
         self.draws = int(meta["draws"])
         self._progress = meta.get("progress")
 
-    def save(self, path: str | os.PathLike, optimizer: torch.optim.Optimizer | None = None) -> None:
-        """Write student, target, counters, config (and optionally the optimizer state) to one
-        safetensors file, atomically (temporary file + ``os.replace``); no pickle."""
-        from safetensors.torch import save_file
+    @property
+    def progress_is_set(self) -> bool:
+        """Whether :attr:`progress` holds a value set by hand (else it is counted)."""
+        return self._progress is not None
 
-        state = self.state_dict()
-        tensors: dict[str, Tensor] = {}
-        for part in ("student", "target"):
-            for key, value in state[part].items():
-                tensors[f"{part}.{key}"] = _plain(value, f"{part}.{key}")
-        metadata = {"format": FORMAT, "meta": json.dumps(state["meta"])}
+    def save(self, path: str | os.PathLike, optimizer: torch.optim.Optimizer | None = None) -> None:
+        """Write student, target, counters, config (and optionally the optimizer state) to the
+        checkpoint directory ``path`` (:func:`policyprune.checkpoint.save_state`: atomic, no
+        pickle). The global random states are not saved: :func:`distill` does that."""
+        objects: dict[str, Any] = {"distiller": self}
         if optimizer is not None:
-            opt_meta, opt_tensors = _flatten_optimizer(optimizer)
-            tensors.update(opt_tensors)
-            metadata["optimizer"] = json.dumps(opt_meta)
-        _atomic_write(Path(path), lambda tmp: save_file(tensors, str(tmp), metadata=metadata))
+            objects["optimizer"] = optimizer
+        save_state(path, objects, rng=False)
 
     def load(self, path: str | os.PathLike, optimizer: torch.optim.Optimizer | None = None) -> None:
-        """Restore :meth:`save`'s file (and the optimizer state, when saved and given)."""
-        from safetensors import safe_open
-
-        with safe_open(str(path), framework="pt") as f:
-            metadata = f.metadata() or {}
-            if metadata.get("format") != FORMAT:
-                raise ValueError(
-                    f"{path}: expected a {FORMAT!r} safetensors file, got format "
-                    f"{metadata.get('format')!r}"
-                )
-            tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118
-        state: dict[str, Any] = {"student": {}, "target": {}, "meta": json.loads(metadata["meta"])}
-        for key, value in tensors.items():
-            part, _, name = key.partition(".")
-            if part in ("student", "target"):
-                state[part][name] = value
-        self.load_state_dict(state)
+        """Restore :meth:`save`'s directory, or the distiller in a :func:`distill` checkpoint
+        (and the optimizer state, when saved and given); the global random states are kept."""
+        objects: dict[str, Any] = {"distiller": self}
         if optimizer is not None:
-            if "optimizer" not in metadata:
-                raise ValueError(f"{path}: holds no optimizer state (saved without optimizer=)")
-            optimizer.load_state_dict(
-                _unflatten_optimizer(json.loads(metadata["optimizer"]), tensors)
-            )
-
-
-# ---- safetensors helpers -------------------------------------------------------------------------
-def _plain(value: Any, key: str) -> Tensor:
-    if not isinstance(value, Tensor):
-        raise TypeError(f"{key}: only tensors can be saved, got {type(value).__name__}")
-    # clone: safetensors refuses tensors sharing storage (tied weights, views).
-    return value.detach().cpu().contiguous().clone()
-
-
-def _flatten_optimizer(
-    optimizer: torch.optim.Optimizer,
-) -> tuple[dict[str, Any], dict[str, Tensor]]:
-    sd = optimizer.state_dict()
-    tensors: dict[str, Tensor] = {}
-    state_meta: dict[str, dict[str, Any]] = {}
-    for pid, entries in sd["state"].items():
-        state_meta[str(pid)] = {}
-        for name, value in entries.items():
-            if isinstance(value, Tensor):
-                key = f"optimizer.{pid}.{name}"
-                tensors[key] = _plain(value, key)
-                state_meta[str(pid)][name] = {"tensor": key}
-            else:
-                state_meta[str(pid)][name] = {"value": value}
-    try:
-        json.dumps(sd["param_groups"])
-        json.dumps(state_meta)
-    except TypeError as err:
-        raise TypeError(f"optimizer state: not JSON-serialisable ({err})") from None
-    return {"param_groups": sd["param_groups"], "state": state_meta}, tensors
-
-
-def _unflatten_optimizer(meta: dict[str, Any], tensors: dict[str, Tensor]) -> dict[str, Any]:
-    state = {
-        int(pid): {
-            name: tensors[v["tensor"]] if "tensor" in v else v["value"]
-            for name, v in entries.items()
-        }
-        for pid, entries in meta["state"].items()
-    }
-    # JSON turned tuples (Adam's betas) into lists; give them back.
-    groups = [
-        {k: (tuple(v) if isinstance(v, list) and k != "params" else v) for k, v in g.items()}
-        for g in meta["param_groups"]
-    ]
-    return {"state": state, "param_groups": groups}
-
-
-def _atomic_write(path: Path, write: Callable[[Path], Any]) -> None:
-    # Checkpoints may go into a run folder that does not exist yet.
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(path, "checkpoint") as tmp:
-        write(tmp)
+            objects["optimizer"] = optimizer
+        load_state(path, objects, rng=False, strict=False)
 
 
 # ---- reference driver ----------------------------------------------------------------------------
-def _batches_forever(batches: Iterable[Any]) -> Iterator[Any]:
-    while True:
-        seen = False
-        for batch in batches:
-            seen = True
-            yield batch
-        if not seen or iter(batches) is batches:
-            raise ValueError(
-                "batches: ran out (pass a re-iterable such as a DataLoader, or enough batches)"
-            )
-
-
-def _to_device(obj: Any, device: torch.device | str | None) -> Any:
-    if device is None:
-        return obj
-    if isinstance(obj, Tensor):
-        return obj.to(device, non_blocking=True)
-    if isinstance(obj, Mapping):
-        return {k: _to_device(v, device) for k, v in obj.items()}
-    return obj
+_UNSET: Any = object()
 
 
 def distill(
@@ -566,61 +642,88 @@ def distill(
     optimizer: torch.optim.Optimizer,
     *,
     lr_scheduler: Any | None = None,
-    grad_clip: float | None = None,
+    clip_grad_norm: float | None = None,
     device: torch.device | str | None = None,
     checkpoint: str | os.PathLike | None = None,
     checkpoint_every: int | None = None,
+    resume: str | os.PathLike | bool | None = None,
+    check_finite: bool = True,
     progress: bool = True,
     callback: Callable[[int, float], None] | None = None,
+    grad_clip: Any = _UNSET,
 ) -> list[float]:
-    """Reference loop: ``steps`` optimizer steps of ``loss -> backward -> step -> update_target``.
+    """Reference loop: ``steps`` optimizer steps of ``loss -> backward -> step -> update_target``
+    through :func:`policyprune.train.fit`.
 
-    Batches are cycled (re-iterated) as needed. Without ``total_steps`` in the config and no
-    progress set by hand, progress is counted over this call's ``steps`` (after the warm-up
-    steps still to run). ``checkpoint`` is
-    written (with the optimizer state) every ``checkpoint_every`` steps and at the end. A rich
+    Batches are re-iterated as needed. Without ``total_steps`` in the config and no progress set
+    by hand, progress is counted over this run's ``steps`` (after the warm-up steps still to
+    run). ``checkpoint`` (a directory: distiller, optimizer, scheduler, data position, random
+    states) is written every ``checkpoint_every`` steps and at the end; ``resume`` continues
+    from one bit-identically (``resume=True``: from ``checkpoint`` when it exists). A rich
     progress bar shows loss and EMA decay (rank 0 only). Returns the per-step losses.
+    ``grad_clip`` is the deprecated name of ``clip_grad_norm``.
 
-    >>> # losses = distill(d, loader, 1000, torch.optim.AdamW(student.parameters(), 1e-4))
+    >>> import torch
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> from policyprune.sampling.schedules import DiscreteSchedule
+    >>> teacher = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=2,
+    ...     n_head=2, n_emb=16, causal_attn=True)
+    >>> d = ConsistencyDistiller(teacher, copy.deepcopy(teacher), DiscreteSchedule.make(100))
+    >>> data = [{"action": torch.randn(4, 8, 2), "cond": {"cond": torch.randn(4, 2, 4)}}]
+    >>> opt = torch.optim.AdamW(d.student.parameters(), 1e-4)
+    >>> losses = distill(d, data, 3, opt, progress=False)
+    >>> len(losses), d.step
+    (3, 3)
     """
     if not (_is_int(steps) and steps >= 1):
         raise ValueError(f"steps: expected an int >= 1, got {steps!r}")
-    count_here = distiller.config.total_steps is None and distiller._progress is None
-    warm = max(distiller.config.warmup_steps - distiller.step, 0)  # warm-up steps left
-    params = [p for g in optimizer.param_groups for p in g["params"]]
-    losses: list[float] = []
-    show = progress and _rank() == 0
-    bar_ctx: Any = contextlib.nullcontext()
-    if show:
-        bar_ctx = step_bar("loss {task.fields[loss]:.4g}  ema {task.fields[ema]:.4f}")
-    it = _batches_forever(batches)
-    with bar_ctx as bar:
-        task = bar.add_task("distill", total=steps, loss=float("nan"), ema=0.0) if show else None
-        for i in range(steps):
-            if count_here:
-                distiller.progress = max(i - warm, 0) / max(steps - warm, 1)
-            batch = _to_device(next(it), device)
-            optimizer.zero_grad(set_to_none=True)
-            loss = distiller.loss(batch)
-            loss.backward()
-            if grad_clip is not None:
-                torch.nn.utils.clip_grad_norm_(params, grad_clip)
-            optimizer.step()
-            if lr_scheduler is not None:
-                lr_scheduler.step()
-            mu = distiller.update_target()
-            value = float(loss.detach())
-            losses.append(value)
-            if callback is not None:
-                callback(distiller.step, value)
-            if show:
-                bar.update(task, advance=1, loss=value, ema=mu)
-            due = checkpoint_every and (i + 1) % checkpoint_every == 0
-            if checkpoint is not None and due and _rank() == 0:
-                distiller.save(checkpoint, optimizer)
-    if checkpoint is not None and _rank() == 0:
-        distiller.save(checkpoint, optimizer)
-    return losses
+    if grad_clip is not _UNSET:
+        if clip_grad_norm is not None:
+            raise ValueError("grad_clip: deprecated alias of clip_grad_norm; pass only one")
+        warnings.warn(
+            "distill(grad_clip=...) is deprecated; use clip_grad_norm=", DeprecationWarning, 2
+        )
+        clip_grad_norm = grad_clip
+    source = resume_path(resume, checkpoint)
+    if source is not None:
+        plan = read_extra(source)["distill"]  # how the interrupted run counted its progress
+    else:
+        plan = {
+            "count_progress": distiller.config.total_steps is None
+            and not distiller.progress_is_set,
+            "warmup_left": max(distiller.config.warmup_steps - distiller.step, 0),
+        }
+    warm = int(plan["warmup_left"])
+    ema = {"mu": 0.0}
+
+    def count_progress(i: int) -> None:
+        distiller.progress = max(i - warm, 0) / max(steps - warm, 1)
+
+    def update_target(_: int) -> None:
+        ema["mu"] = distiller.update_target()
+
+    return fit(
+        [p for g in optimizer.param_groups for p in g["params"]],
+        distiller.loss,
+        batches,
+        optimizer,
+        steps,
+        lr_scheduler=lr_scheduler,
+        clip_grad_norm=clip_grad_norm,
+        before_step=[count_progress] if plan["count_progress"] else [],
+        after_step=[update_target],
+        callbacks=[] if callback is None else [lambda _, value: callback(distiller.step, value)],
+        state={"distiller": distiller},
+        extra={"distill": plan},
+        checkpoint=checkpoint,
+        checkpoint_every=checkpoint_every,
+        resume=source,
+        check_finite=check_finite,
+        device=device,
+        label="distill",
+        progress=progress,
+        fields={"ema": lambda: ema["mu"]},
+    )
 
 
 __all__ = [

@@ -16,11 +16,19 @@ Example:
     ...                          prune_steps=2, finetune_steps=1, progress=False)
     >>> len(run.model.decoder.layers), run.result.depth()
     (2, {'decoder': 2})
+
+With ``checkpoint=dir`` both phases checkpoint into ``dir`` (the phase, the weights, the gates,
+the optimizer, the data position, the random states and, in the fine-tune phase, the finalize
+result); ``resume=dir`` (or ``resume=True``) continues a killed run to the same weights, bit for
+bit, as an uninterrupted one (see :func:`policyprune.train.fit` for what the data must allow).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Iterator, Mapping
+import copy
+import os
+import warnings
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -28,12 +36,16 @@ import torch
 from torch import Tensor, nn
 
 from ..adapter import Adapter
-from ..progress import step_bar
+from ..errors import check_int, check_real
+from ..train import BatchStream, fit, read_extra, resume_path
 from .gates import PruneConfig, insert_gates
-from .surgery import PruneResult, finalize
+from .surgery import PruneResult, apply_prune, finalize
 
 LossFn = Callable[[nn.Module, Any], Tensor]
 OptimizerFactory = Callable[[Any], torch.optim.Optimizer]
+
+_UNSET: Any = object()
+_KEY = "prune_and_finetune"
 
 
 @dataclass
@@ -44,42 +56,6 @@ class PruneRun:
     result: PruneResult
     prune_losses: list[float] = field(default_factory=list)
     finetune_losses: list[float] = field(default_factory=list)
-
-
-def _train(
-    model: nn.Module,
-    loss_fn: LossFn,
-    batches: Iterator[Any],
-    opt: torch.optim.Optimizer,
-    steps: int,
-    label: str,
-    progress: bool,
-    on_step: Callable[[int], None] | None = None,
-    clip_grad: float | None = None,
-) -> list[float]:
-    losses: list[float] = []
-    model.train()
-    with step_bar(enabled=progress) as bar:
-        task = bar.add_task(label, total=steps, loss=float("nan"))
-        for step in range(steps):
-            if on_step is not None:
-                on_step(step)
-            try:
-                batch = next(batches)
-            except StopIteration:
-                raise ValueError(
-                    f"batches: ran out after {step} of {steps} {label} steps; pass an endless "
-                    "iterator (e.g. itertools.cycle over a DataLoader)"
-                ) from None
-            loss = loss_fn(model, batch)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if clip_grad is not None:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), clip_grad)
-            opt.step()
-            losses.append(float(loss.detach()))
-            bar.update(task, advance=1, loss=losses[-1])
-    return losses
 
 
 def prune_and_finetune(
@@ -95,51 +71,91 @@ def prune_and_finetune(
     adapter: Adapter | str | None = None,
     scores: Mapping[str, float] | None = None,
     optimizer: OptimizerFactory = torch.optim.AdamW,
-    clip_grad: float | None = 1.0,
+    clip_grad_norm: float | None = 1.0,
+    checkpoint: str | os.PathLike | None = None,
+    checkpoint_every: int | None = None,
+    resume: str | os.PathLike | bool | None = None,
+    check_finite: bool = True,
     progress: bool = True,
+    clip_grad: Any = _UNSET,
 ) -> PruneRun:
     """Train weights and gates jointly for ``prune_steps``, finalize, fine-tune the cut model.
 
     ``loss_fn(model, batch)`` is the user's own training loss (e.g. DP-T's epsilon MSE);
-    ``batches`` is an iterator yielding batches. ``policy`` ends up ungated at full depth, with
-    the jointly trained weights (usable as a distillation teacher); the pruned copy is returned.
+    ``batches`` an endless iterator or a re-iterable (a DataLoader, re-iterated as needed; both
+    phases read one stream). ``policy`` ends up ungated at full depth, with the jointly trained
+    weights (usable as a distillation teacher); the pruned copy is returned. Both phases run
+    through :func:`policyprune.train.fit`; ``clip_grad`` is the deprecated name of
+    ``clip_grad_norm``. On resume, pass the same (untrained) ``policy`` and data as the first
+    call.
 
-    >>> # run = prune_and_finetune(policy, my_loss, batches, PruneConfig("2:8"), prune_steps=2000)
-    >>> # run.model, run.result.kept  (full example in the module docstring)
+    >>> prune_and_finetune(None, None, [], PruneConfig(scheme="1:2"), prune_steps=1, lr=-1)
+    Traceback (most recent call last):
+    ...
+    policyprune.errors.InvalidValue: lr: expected a finite float > 0, got -1.0
     """
-    if prune_steps < 1:
-        raise ValueError(f"prune_steps: expected >= 1, got {prune_steps}")
-    if finetune_steps < 0:
-        raise ValueError(f"finetune_steps: expected >= 0, got {finetune_steps}")
-    batches = iter(batches)
-    gates = insert_gates(policy, config, adapter, scores)
-    opt = optimizer(gates.param_groups(lr=lr, weight_decay=weight_decay))
-    denom = max(prune_steps - 1, 1)
-    prune_losses = _train(
-        policy,
-        loss_fn,
-        batches,
-        opt,
-        prune_steps,
-        "prune (joint gates + weights)",
-        progress,
-        on_step=lambda s: gates.step(s / denom),
-        clip_grad=clip_grad,
+    prune_steps = check_int("prune_steps", prune_steps, low=1)  # type: ignore[assignment]
+    finetune_steps = check_int("finetune_steps", finetune_steps, low=0)  # type: ignore[assignment]
+    lr = check_real("lr", lr, low=0, low_open=True)  # type: ignore[assignment]
+    weight_decay = check_real("weight_decay", weight_decay, low=0)  # type: ignore[assignment]
+    if clip_grad is not _UNSET:
+        if clip_grad_norm != 1.0:
+            raise ValueError("clip_grad: deprecated alias of clip_grad_norm; pass only one")
+        warnings.warn(
+            "prune_and_finetune(clip_grad=...) is deprecated; use clip_grad_norm=",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        clip_grad_norm = clip_grad
+    source = resume_path(resume, checkpoint)
+    saved = read_extra(source)[_KEY] if source is not None else {"phase": "prune"}
+    stream = BatchStream(batches)
+    common: dict[str, Any] = dict(
+        clip_grad_norm=clip_grad_norm,
+        checkpoint=checkpoint,
+        checkpoint_every=checkpoint_every,
+        check_finite=check_finite,
+        progress=progress,
     )
-    pruned, result = finalize(policy, gates)
+    if saved["phase"] == "prune":
+        gates = insert_gates(policy, config, adapter, scores)
+        opt = optimizer(gates.param_groups(lr=lr, weight_decay=weight_decay))
+        denom = max(prune_steps - 1, 1)
+        prune_losses = fit(
+            policy,
+            lambda batch: loss_fn(policy, batch),
+            stream,
+            opt,
+            prune_steps,
+            before_step=[lambda step: gates.step(step / denom)],
+            state={"policy": policy},
+            extra={_KEY: {"phase": "prune"}},
+            resume=source,
+            label="prune (joint gates + weights)",
+            **common,
+        )
+        pruned, result = finalize(policy, gates)
+        source = None  # the fine-tune starts afresh
+    else:  # killed while fine-tuning: the checkpoint holds policy, result and pruned weights
+        result = PruneResult.from_json(saved["result"])
+        prune_losses = [float(v) for v in saved["prune_losses"]]
+        pruned = apply_prune(copy.deepcopy(policy), result)
     finetune_losses: list[float] = []
     if finetune_steps:
         opt = optimizer(
             [{"params": list(pruned.parameters()), "lr": lr, "weight_decay": weight_decay}]
         )
-        finetune_losses = _train(
+        phase = {"phase": "finetune", "result": result.to_json(), "prune_losses": prune_losses}
+        finetune_losses = fit(
             pruned,
-            loss_fn,
-            batches,
+            lambda batch: loss_fn(pruned, batch),
+            stream,
             opt,
             finetune_steps,
-            "fine-tune (pruned)",
-            progress,
-            clip_grad=clip_grad,
+            state={"policy": policy, "pruned": pruned},
+            extra={_KEY: phase},
+            resume=source,
+            label="fine-tune (pruned)",
+            **common,
         )
     return PruneRun(pruned, result, prune_losses, finetune_losses)
