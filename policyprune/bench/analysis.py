@@ -31,8 +31,10 @@ from typing import Any
 
 import torch
 
+from ..adapter import DenoiserInputs
 from ..deploy.tracing import traceable
 from ..deploy.wrap import GraphModule
+from ..errors import InvalidType
 from .flops import FLOPS_NOTE, count_flops
 from .latency import BACKENDS, Backend, LatencyStats, parse_backends
 from .params import params_read
@@ -349,9 +351,10 @@ def _component_result(comp: Component, batch: int, seed: int) -> ComponentResult
 
 
 def analyze(
-    spec: PolicySpec,
+    spec: PolicySpec | torch.nn.Module,
     backends: str | Sequence[str] = ("torch", "onnxruntime", "coreml"),
     *,
+    example_inputs: DenoiserInputs | None = None,
     warmup: int = 2,
     repeats: int = 10,
     budget_s: float | None = 5.0,
@@ -365,7 +368,10 @@ def analyze(
     and the whole sampler as one call.
 
     Args:
-        spec: what to analyze (a preset or :meth:`PolicySpec.from_policy`).
+        spec: what to analyze (a preset or :meth:`PolicySpec.from_policy`), or a bare
+            ``nn.Module`` (analyzed as ``PolicySpec.from_policy(module, example_inputs=...)``).
+        example_inputs: one denoiser call's inputs (:class:`policyprune.DenoiserInputs`), for
+            policies whose adapter cannot build them (the generic fallback).
         backends: names from :data:`policyprune.bench.latency.BACKENDS` (or a comma string).
         warmup, repeats, budget_s: per graph: untimed calls, max timed calls, and the time
             after which timing stops early (never below 3 timed calls).
@@ -379,6 +385,12 @@ def analyze(
 
     >>> # analyze(PRESETS["dp-t"](), "torch,onnxruntime").to_json()
     """
+    if isinstance(spec, torch.nn.Module):
+        spec = PolicySpec.from_policy(spec, example_inputs=example_inputs)
+    elif not isinstance(spec, PolicySpec):
+        raise InvalidType("spec", "a PolicySpec or an nn.Module", type(spec).__name__)
+    elif example_inputs is not None:
+        spec = spec.with_example_inputs(example_inputs)
     names = parse_backends(list(backends) if not isinstance(backends, str) else backends)
     if max_graph_nfe < 0:
         raise ValueError(f"max_graph_nfe: expected an integer >= 0, got {max_graph_nfe}")

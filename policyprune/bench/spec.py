@@ -29,8 +29,10 @@ from typing import Any
 import torch
 from torch import nn
 
-from ..adapter import Adapter, Conditioning, get_adapter
+from ..adapter import Adapter, Conditioning, DenoiserInputs, get_adapter
 from ..deploy.wrap import DenoiserGraph, GraphModule, PrepareGraph, SamplerGraph, TensorCall
+from ..errors import InvalidValue
+from ..inputs import EXAMPLE_INPUTS_HINT, with_example_inputs
 
 #: Sampler kinds (CLI names) and their classes in :mod:`policyprune.sampling`.
 SAMPLER_CLASSES: dict[str, str] = {
@@ -167,20 +169,72 @@ class PolicySpec:
         nfe: int | None = None,
         encoders: Sequence[Component] = (),
         notes: Sequence[str] = (),
+        example_inputs: DenoiserInputs | None = None,
     ) -> PolicySpec:
         """Spec of a bare policy: its adapter (looked up when not given) and a default sampler.
 
-        >>> # PolicySpec.from_policy(my_policy, "dpt", sampler="consistency", nfe=4)
+        ``example_inputs`` (a :class:`policyprune.DenoiserInputs`) gives the shapes of one
+        denoiser call when the adapter cannot build them (the generic fallback); the spec's
+        adapter then answers from them (:func:`policyprune.inputs.with_example_inputs`).
+
+        >>> import torch
+        >>> from torch import nn
+        >>> from policyprune import DenoiserInputs
+        >>> class Net(nn.Module):  # found by the generic fallback: a list of attention blocks
+        ...     def __init__(self):
+        ...         super().__init__()
+        ...         self.inp = nn.Linear(2, 16)
+        ...         self.blocks = nn.ModuleList([nn.TransformerEncoderLayer(16, 2, 32,
+        ...             dropout=0.0, batch_first=True) for _ in range(2)])
+        ...     def forward(self, sample, t, obs):
+        ...         h = self.inp(sample) + obs[:, None] + t[:, None, None]
+        ...         for block in self.blocks:
+        ...             h = block(h)
+        ...         return h[..., :2]
+        >>> ex = DenoiserInputs(torch.zeros(1, 8, 2), torch.tensor([10]), {"obs": torch.zeros(1, 16)})
+        >>> spec = PolicySpec.from_policy(Net(), sampler="consistency", nfe=4, example_inputs=ex)
+        >>> spec.adapter.name, spec.nfe, spec.sampler.action_shape
+        ('generic', 4, (8, 2))
         """
         if not isinstance(policy, nn.Module):
             raise TypeError(f"policy: expected an nn.Module, got {type(policy).__name__}")
         if batch < 1:
             raise ValueError(f"batch: expected an integer >= 1, got {batch}")
         ad = adapter if isinstance(adapter, Adapter) else get_adapter(adapter or policy)
+        if example_inputs is not None:
+            ad = with_example_inputs(ad, example_inputs)
         policy.eval()
-        smp = build_sampler(policy, ad, sampler, nfe)
+        try:
+            smp = build_sampler(policy, ad, sampler, nfe)
+        except NotImplementedError as err:  # the adapter cannot build inputs: say what to pass
+            raise InvalidValue(
+                "example_inputs",
+                f"one denoiser call's inputs for {type(policy).__name__} (its adapter "
+                f"{ad.name!r} cannot build them)",
+                "None",
+                EXAMPLE_INPUTS_HINT,
+            ) from err
         return cls(
             name or type(policy).__name__, policy, ad, smp, list(encoders), batch, list(notes)
+        )
+
+    def with_example_inputs(self, example_inputs: DenoiserInputs) -> PolicySpec:
+        """The same spec whose adapter answers ``example_inputs`` from the given ones (for a
+        spec built by hand on an adapter that cannot build inputs).
+
+        >>> from policyprune.adapters.dpt import TransformerForDiffusion
+        >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=2,
+        ...     n_head=2, n_emb=16, causal_attn=True)
+        >>> spec = PolicySpec.from_policy(m)
+        >>> ex = spec.adapter.example_inputs(m, batch=1)
+        >>> spec.with_example_inputs(ex).condition() == ex.cond
+        True
+        """
+        return replace(
+            self,
+            adapter=with_example_inputs(self.adapter, example_inputs),
+            encoders=list(self.encoders),
+            notes=list(self.notes),
         )
 
     # ---- derived ---------------------------------------------------------------------------

@@ -18,8 +18,10 @@ from typing import Any, Literal
 import numpy as np
 from torch import nn
 
-from ..adapter import Conditioning
+from ..adapter import Conditioning, DenoiserInputs
 from ..atomic import atomic_path, check_output_path
+from ..errors import InvalidValue
+from ..inputs import EXAMPLE_INPUTS_HINT, check_example_inputs
 from .coreml import CoreMLSpec, coreml_unavailable_reason, export_coreml, load_coreml
 from .onnx import OnnxSpec, export_onnx, ort_session, run_session
 from .parity import TOLERANCE, Parity, check_parity
@@ -127,6 +129,7 @@ def export(
     format: Format = "onnx",
     *,
     cond: Conditioning | None = None,
+    example_inputs: DenoiserInputs | None = None,
     precision: str | None = None,
     batch: int = 1,
     parity_draws: int = 4,
@@ -149,8 +152,11 @@ def export(
             atomically: no half-written file on failure.
         format: ``"onnx"`` (dynamic batch axis, ONNX Runtime parity on batches 1 and 3) or
             ``"coreml"`` (mlprogram at fixed ``batch``; parity only on macOS).
-        cond: example conditioning (keys, static values, per-sample shapes); default: the
-            adapter's example inputs.
+        cond: example conditioning (keys, static values, per-sample shapes); default:
+            ``example_inputs.cond``, else the adapter's example inputs.
+        example_inputs: one denoiser call's inputs (:class:`policyprune.DenoiserInputs`), for
+            policies whose adapter cannot build them (the generic fallback): its ``cond`` is the
+            example conditioning and its ``sample`` must have the sampler's action shape.
         precision: ``"fp32"`` (ONNX; Core ML option) or ``"fp16"`` (Core ML default).
         tol: max abs error allowed (default 1e-4 for FP32, 5e-2 for FP16).
 
@@ -165,7 +171,28 @@ def export(
     if format == "onnx" and precision != "fp32":
         raise ValueError(f"precision: ONNX export is fp32 only, got {precision!r}")
     tol = TOLERANCE[precision] if tol is None else tol
-    graph = SamplerGraph(sampler, cond)
+    action_shape = None
+    if example_inputs is not None:
+        example_inputs = check_example_inputs(example_inputs)
+        action_shape = tuple(example_inputs.sample.shape[1:])
+        own = getattr(sampler, "action_shape", None)
+        if own is not None and tuple(own) != action_shape:
+            raise InvalidValue(
+                "example_inputs.sample",
+                f"a tensor (B, {', '.join(map(str, own))}) (the sampler's action shape)",
+                f"shape {tuple(example_inputs.sample.shape)}",
+            )
+        cond = example_inputs.cond if cond is None else cond
+    try:
+        graph = SamplerGraph(sampler, cond, action_shape)
+    except NotImplementedError as err:  # the adapter cannot build inputs: say what to pass
+        raise InvalidValue(
+            "example_inputs",
+            "one denoiser call's inputs (the sampler's adapter "
+            f"{getattr(sampler.adapter, 'name', '?')!r} cannot build them)",
+            "None",
+            EXAMPLE_INPUTS_HINT,
+        ) from err
     start = time.perf_counter()
     if format == "onnx":
         spec, parity, note = _onnx(graph, out, parity_draws, tol, strict, optimize, opset)

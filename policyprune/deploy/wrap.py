@@ -265,12 +265,19 @@ class SamplerGraph(GraphModule):
         sampler: a policyprune sampler (see :mod:`policyprune.sampling`).
         cond: example conditioning; its tensor keys (sorted) become inputs, the rest is baked.
             ``None``: the adapter's example inputs.
+        action_shape: one sample's action shape; default: the sampler's ``action_shape``
+            (fixed at its construction), else the adapter's.
 
     >>> # g = SamplerGraph(ConsistencySampler(policy, adapter, schedule, nfe=4))
     >>> # g.input_names == ("cond", "noise", "step_noise")
     """
 
-    def __init__(self, sampler: nn.Module, cond: Conditioning | None = None) -> None:
+    def __init__(
+        self,
+        sampler: nn.Module,
+        cond: Conditioning | None = None,
+        action_shape: Sequence[int] | None = None,
+    ) -> None:
         super().__init__()
         check_sampler(sampler)
         self.sampler = sampler
@@ -281,7 +288,11 @@ class SamplerGraph(GraphModule):
         self.cond_keys = tuple(tensors)
         names = _unique_names(self.cond_keys, RESERVED)
         batch = next(iter(tensors.values())).shape[0] if tensors else 1
-        action_shape = tuple(adapter.action_shape(policy))
+        if action_shape is None:
+            # The sampler fixed its shape when built; asking the adapter again would fail for
+            # adapters that cannot build inputs (the generic fallback).
+            action_shape = getattr(sampler, "action_shape", None) or adapter.action_shape(policy)
+        action_shape = tuple(action_shape)
         like = next(iter(tensors.values()), None)
         dtype = like.dtype if like is not None and like.is_floating_point() else torch.float32
         self._examples = {

@@ -41,6 +41,7 @@ from torch import Tensor, nn
 
 from ..adapter import Adapter, BlockGroup, DenoiserInputs, get_adapter, get_submodule
 from ..errors import InvalidValue, check_type
+from ..inputs import check_example_inputs
 from .scheme import NMGroup, SchemeLike, parse_runs, plan_scheme
 from .scoring import METHODS, normalize_scores, score_blocks
 
@@ -503,9 +504,7 @@ def insert_gates(
     if not isinstance(config, PruneConfig):
         raise TypeError(f"config: expected a PruneConfig, got {type(config).__name__}")
     if example_inputs is not None:
-        check_type(
-            "example_inputs", example_inputs, DenoiserInputs, "a policyprune.DenoiserInputs or None"
-        )
+        example_inputs = check_example_inputs(example_inputs)
     check_type("check", check, bool, "True or False")
     if isinstance(getattr(policy, GATES_ATTR, None), GateSet):
         raise ValueError(
