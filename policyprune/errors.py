@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import os
 from collections.abc import Iterable
 from typing import Any
 
@@ -78,6 +79,47 @@ class InvalidType(ValidationError, TypeError):
         message: str | None = None,
     ) -> None:
         TypeError.__init__(self, self._init(field, expected, got, hint, message))
+
+
+class CorruptArtifact(ValidationError, ValueError):
+    """A saved file that cannot be used: truncated, of another format, edited by hand, or
+    inconsistent with the files beside it. The message names the file, what is wrong and what
+    to do; ``path``, ``problem`` and ``fix`` are kept as attributes.
+
+    >>> err = CorruptArtifact("run/prune.json", "not valid JSON (line 1)", "save the model again")
+    >>> str(err)
+    'run/prune.json: not valid JSON (line 1); save the model again'
+    >>> isinstance(err, ValueError)
+    True
+    """
+
+    def __init__(self, path: str | os.PathLike, problem: str, fix: str) -> None:
+        self.path, self.problem, self.fix = os.fspath(path), problem, fix
+        self.field, self.expected, self.got = self.path, fix, problem
+        ValueError.__init__(self, f"{self.path}: {problem}; {fix}")
+
+
+class WriteFailed(OSError):
+    """The operating system refused a write (disk full, read-only file system, no permission).
+
+    Raised by the atomic writers only after the temp copy is removed, so the message can say
+    that the target was not changed. It is an ``OSError`` with the original ``errno`` (not a
+    validation error: the input was fine, the machine was not).
+
+    >>> import errno
+    >>> err = WriteFailed("out/m.onnx", OSError(errno.ENOSPC, "No space left on device"))
+    >>> err.errno == errno.ENOSPC, str(err)
+    (True, 'out/m.onnx: could not write (No space left on device); nothing was changed')
+    """
+
+    def __init__(self, path: str | os.PathLike, cause: OSError, unchanged: str | None = None):
+        self.path = os.fspath(path)
+        reason = cause.strerror or str(cause)
+        text = f"{self.path}: could not write ({reason}); " + (unchanged or "nothing was changed")
+        OSError.__init__(self, cause.errno, text)
+
+    def __str__(self) -> str:
+        return str(self.args[1])
 
 
 def is_int(value: Any) -> bool:
@@ -215,9 +257,11 @@ def check_type(field: str, value: Any, kind: type | tuple[type, ...], expected: 
 
 
 __all__ = [
+    "CorruptArtifact",
     "InvalidType",
     "InvalidValue",
     "ValidationError",
+    "WriteFailed",
     "check_choice",
     "check_int",
     "check_real",

@@ -68,7 +68,8 @@ def test_integer_inputs_become_int32_and_path_is_checked(tmp_path):
     assert [(t.name, t.dtype) for t in spec.outputs] == [("feat", "float32")]
     with pytest.raises(ValueError, match="ending in .mlpackage"):
         export_coreml(graph, tmp_path / "emb.onnx")
-    with pytest.raises(FileNotFoundError, match="does not exist"):
-        export_coreml(graph, tmp_path / "nope" / "emb.mlpackage")
+    (tmp_path / "file").write_text("")  # missing parents are created; a file in the way is not
+    with pytest.raises(ValueError, match="is not a directory"):
+        export_coreml(graph, tmp_path / "file" / "emb.mlpackage")
     with pytest.raises(ValueError, match="precision"):
         export_coreml(graph, tmp_path / "emb2.mlpackage", precision="int8")

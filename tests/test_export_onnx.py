@@ -129,9 +129,15 @@ def test_failed_export_leaves_no_file(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_missing_directory_is_a_clear_error(tmp_path):
-    with pytest.raises(FileNotFoundError, match="directory .*missing does not exist"):
-        export(consistency(tiny_dpt(1), 1), tmp_path / "missing" / "x.onnx")
+def test_missing_directory_is_created_and_a_file_in_the_way_is_refused(tmp_path):
+    # one policy for a missing parent everywhere (docs/failure-modes.md): create it
+    result = export(consistency(tiny_dpt(1), 1), tmp_path / "a" / "b" / "x.onnx", parity_draws=1)
+    assert result.path.is_file() and sorted(p.name for p in result.path.parent.iterdir()) == [
+        "x.onnx"
+    ]
+    (tmp_path / "file").write_text("")
+    with pytest.raises(ValueError, match=r"export path: .*file is not a directory"):
+        export(consistency(tiny_dpt(1), 1), tmp_path / "file" / "x.onnx")
 
 
 def test_bad_arguments():
