@@ -226,14 +226,34 @@ def _read(path: str | os.PathLike) -> tuple[Path, dict[str, Any]]:
 
 
 def read_extra(path: str | os.PathLike) -> dict[str, Any]:
-    """The ``extra`` of a checkpoint, without loading anything else (no tensors in it).
+    """The ``extra`` of a checkpoint, without loading its objects (only the tensors of
+    ``extra`` are read).
 
     >>> import tempfile
     >>> read_extra(save_state(tempfile.mkdtemp() + "/c", extra={"phase": "prune"}))
     {'phase': 'prune'}
     """
-    _, doc = _read(path)
-    return _decode(doc["extra"], {})
+    from safetensors import safe_open
+
+    path, doc = _read(path)
+    keys: list[str] = []
+    _tensor_keys(doc["extra"], keys)
+    tensors: dict[str, Tensor] = {}
+    if keys:
+        with safe_open(str(path / TENSORS), framework="pt") as f:
+            tensors = {k: f.get_tensor(k) for k in keys}
+    return _decode(doc["extra"], tensors)
+
+
+def _tensor_keys(value: Any, out: list[str]) -> None:
+    if isinstance(value, list):
+        for v in value:
+            _tensor_keys(v, out)
+    elif isinstance(value, dict):
+        if _TENSOR in value:
+            out.append(value[_TENSOR])
+        for v in value.values():
+            _tensor_keys(v, out)
 
 
 def load_state(

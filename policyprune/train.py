@@ -315,13 +315,16 @@ def fit(
     source = resume_path(resume, checkpoint)
     if source is not None:
         saved = load_state(source, objects)["fit"]
-        start, losses = int(saved["step"]), [float(v) for v in saved["losses"]]
+        start = int(saved["step"])
+        losses = [float(v) for v in torch.as_tensor(saved["losses"], dtype=torch.float64)]
         if start > steps:
             raise InvalidValue("steps", f">= the checkpoint's step {start} ({source})", steps)
 
     def save(done: int) -> None:
         if checkpoint is not None and rank() == 0:
-            meta = {**dict(extra or {}), "fit": {"step": done, "steps": steps, "losses": losses}}
+            # float64 tensor: exact, and kept out of state.json (it grows with the run)
+            curve = torch.tensor(losses, dtype=torch.float64)
+            meta = {**dict(extra or {}), "fit": {"step": done, "steps": steps, "losses": curve}}
             save_state(checkpoint, objects, extra=meta)
 
     if isinstance(model, nn.Module):

@@ -36,8 +36,8 @@ from torch import nn
 
 import policyprune as pp
 from policyprune.distill import ConsistencyDistiller, DistillConfig, distill
-from policyprune.progress import step_bar
 from policyprune.sampling import ConsistencySampler, DDIMSampler, DDPMSampler
+from policyprune.train import fit
 
 from .policy import ModelConfig, ema_decay, ema_update, write_json
 from .train_teacher import Data, diffusion_loss
@@ -73,7 +73,9 @@ class Budget:
 class Batches:
     """Re-iterable random training batches (one pass = ``len(train) // batch_size`` batches).
 
-    Pass ``n`` draws a fresh, seeded permutation, so a resumed distillation sees new data.
+    Pass ``n`` draws the seeded permutation ``default_rng([seed, n])``; the pass counter is the
+    state a checkpoint keeps (``state_dict``), so a resumed run sees the data an uninterrupted
+    one would.
     """
 
     def __init__(self, data: Data, batch_size: int, seed: int) -> None:
@@ -85,6 +87,12 @@ class Batches:
         perm = rng.permutation(len(self.data.train))
         for i in range(len(perm) // self.batch_size):
             yield self.data.batch(perm[i * self.batch_size : (i + 1) * self.batch_size])
+
+    def state_dict(self) -> dict[str, int]:
+        return {"epoch": self.epoch}
+
+    def load_state_dict(self, state: dict[str, int]) -> None:
+        self.epoch = int(state["epoch"])
 
 
 def train_denoiser(
@@ -100,38 +108,45 @@ def train_denoiser(
     label: str = "train",
     batch_size: int = 64,
     progress: bool = True,
+    checkpoint: Path | None = None,
 ) -> nn.Module:
     """DDPM-loss training of ``model`` (and its gates); returns the EMA copy (or the model).
 
     With gates, progress goes 0 -> 1 over ``steps`` (tau anneals) and no EMA is kept: the gated
-    model carries hooks that a copy would still route through the original gates.
+    model carries hooks that a copy would still route through the original gates. The steps run
+    through :func:`policyprune.train.fit`; with ``checkpoint`` (a directory) they are saved
+    every 250 steps and a rerun resumes from there, bit-identically.
     """
     model.train()
     params = gates.param_groups(lr) if gates is not None else model.parameters()
     opt = torch.optim.AdamW(params, lr=lr, betas=(0.9, 0.95), weight_decay=1e-3)
     ema = copy.deepcopy(model).eval().requires_grad_(False) if use_ema and gates is None else None
-    it = iter(_forever(Batches(data, batch_size, seed)))
-    with step_bar(enabled=progress) as bar:
-        task = bar.add_task(label, total=steps, loss=float("nan"))
-        for step in range(steps):
-            if gates is not None:
-                gates.step(step / max(1, steps - 1))
-            torch.manual_seed(seed * 7919 + step)
-            gen = torch.Generator().manual_seed(seed * 1_000_003 + step)
-            loss = diffusion_loss(model, schedule, next(it), gen)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            if ema is not None:
-                ema_update(ema, model, ema_decay(step + 1))
-            bar.update(task, advance=1, loss=float(loss.detach()))
+    gen: dict[str, torch.Generator] = {}
+    ema_step = [] if ema is None else [lambda step: ema_update(ema, model, ema_decay(step + 1))]
+
+    def start_step(step: int) -> None:
+        if gates is not None:
+            gates.step(step / max(1, steps - 1))
+        torch.manual_seed(seed * 7919 + step)
+        gen["now"] = torch.Generator().manual_seed(seed * 1_000_003 + step)
+
+    fit(
+        model,
+        lambda batch: diffusion_loss(model, schedule, batch, gen["now"]),
+        Batches(data, batch_size, seed),
+        opt,
+        steps,
+        before_step=[start_step],
+        after_step=ema_step,
+        state={"model": model} if ema is None else {"model": model, "ema": ema},
+        checkpoint=checkpoint,
+        checkpoint_every=250,
+        resume=True if checkpoint is not None else None,
+        label=label,
+        progress=progress,
+    )
     model.eval()
     return ema if ema is not None else model
-
-
-def _forever(batches: Batches) -> Iterator[dict[str, Any]]:
-    while True:
-        yield from batches
 
 
 # ---- stage 1: which blocks stay -----------------------------------------------------------------
@@ -203,7 +218,8 @@ def distill_stage(
     checkpoint: Path,
     progress: bool = True,
 ) -> tuple[nn.Module, dict[str, Any]]:
-    """Consistency-distil ``student`` from ``teacher``; resumes from ``checkpoint``."""
+    """Consistency-distil ``student`` from ``teacher``; ``checkpoint`` is a directory
+    (:mod:`policyprune.checkpoint`) that a rerun resumes from, bit-identically."""
     t0 = time.time()
     warm = budget.distill_warmup_steps
     total = warm + budget.distill_steps
@@ -213,23 +229,18 @@ def distill_stage(
     opt = torch.optim.AdamW(
         student.parameters(), lr=budget.distill_lr, betas=(0.9, 0.95), weight_decay=1e-3
     )
-    if checkpoint.exists():
-        distiller.load(checkpoint, opt)
-    left = total - distiller.step
-    stream = budget.seed + 2 + distiller.step  # fresh draws after a resume
-    torch.manual_seed(stream)  # dropout: see prune_stage
-    batches = Batches(data, budget.batch_size, stream)
-    losses = []
-    if left > 0:
-        losses = distill(
-            distiller,
-            batches,
-            left,
-            opt,
-            checkpoint=checkpoint,
-            checkpoint_every=250,
-            progress=progress,
-        )
+    torch.manual_seed(budget.seed + 2)  # dropout: see prune_stage
+    batches = Batches(data, budget.batch_size, budget.seed + 2)
+    losses = distill(
+        distiller,
+        batches,
+        total,
+        opt,
+        checkpoint=checkpoint,
+        checkpoint_every=250,
+        resume=True,  # from ``checkpoint`` when it exists: data, RNG and all
+        progress=progress,
+    )
     meta = {
         "distill": distiller.config.to_dict(),
         "steps": distiller.step,

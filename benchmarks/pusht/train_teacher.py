@@ -10,8 +10,10 @@ attention dropout 0 (upstream 0.01), 24000 steps at batch 128 and lr 1e-3 on bot
 human set at 90).
 
 Files in ``--out``: ``config.json`` + ``model.safetensors`` (EMA weights + normaliser, what
-everything downstream loads), ``train_state.safetensors`` (raw weights, EMA, optimizer, step;
-for ``--resume``), ``log.jsonl``. Each is written atomically.
+everything downstream loads), ``train_state/`` (raw weights, EMA, optimizer, data position,
+random states, step: a :mod:`policyprune.checkpoint` directory; a rerun resumes from it, and a
+``train_state.safetensors`` of older runs is converted once), ``log.jsonl``. Each is written
+atomically. The steps run through :func:`policyprune.train.fit`.
 
 Example:
     python -m benchmarks.pusht.train_teacher --out benchmarks/pusht/runs/full/teacher \\
@@ -33,15 +35,16 @@ from typing import Any
 
 import numpy as np
 import torch
+from rich import get_console
 
 from policyprune.bench.latency import torch_threads
+from policyprune.checkpoint import save_state
 from policyprune.data import MinMaxNormalizer, SequenceSampler, episode_split
-from policyprune.progress import step_bar
+from policyprune.train import BatchStream, fit
 
 from .obs import load_lowdim
 from .policy import (
     ModelConfig,
-    atomic_write,
     ema_decay,
     ema_update,
     load_checkpoint,
@@ -141,22 +144,32 @@ def diffusion_loss(
 
 
 # ---- train state (resume) ---------------------------------------------------------------------
-def _save_state(path: Path, model, ema, opt, step: int, meta: dict[str, Any]) -> None:
-    from safetensors.torch import save_file
+class StepBatches:
+    """The teacher's batch stream: batch ``i`` holds the windows drawn by
+    ``default_rng([seed, i])``, so it depends on the step alone (an iterator whose state is the
+    step: a resumed run draws what an uninterrupted one would)."""
 
-    tensors = {f"model.{k}": v.detach().contiguous() for k, v in model.state_dict().items()}
-    tensors.update({f"ema.{k}": v.detach().contiguous() for k, v in ema.state_dict().items()})
-    sd = opt.state_dict()
-    opt_meta = {"param_groups": sd["param_groups"], "state": {}}
-    for pid, entries in sd["state"].items():
-        opt_meta["state"][str(pid)] = sorted(entries)
-        for name, value in entries.items():
-            tensors[f"opt.{pid}.{name}"] = value.detach().contiguous().clone()
-    metadata = {"step": str(step), "optimizer": json.dumps(opt_meta), "meta": json.dumps(meta)}
-    atomic_write(path, lambda p: save_file(tensors, p, metadata=metadata))
+    def __init__(self, data: Data, batch_size: int, seed: int, step: int = 0) -> None:
+        self.data, self.batch_size, self.seed, self.step = data, batch_size, seed, step
+
+    def __iter__(self) -> StepBatches:
+        return self
+
+    def __next__(self) -> dict[str, Any]:
+        rng = np.random.default_rng([self.seed, self.step])
+        self.step += 1
+        return self.data.batch(rng.integers(0, len(self.data.train), self.batch_size))
+
+    def state_dict(self) -> dict[str, int]:
+        return {"step": self.step}
+
+    def load_state_dict(self, state: dict[str, int]) -> None:
+        self.step = int(state["step"])
 
 
-def _load_state(path: Path, model, ema, opt) -> int:
+def _load_legacy_state(path: Path, model, ema, opt) -> int:
+    """Read a ``train_state.safetensors`` written before the teacher used
+    :mod:`policyprune.checkpoint` (model, EMA, optimizer, step); returns the step."""
     from safetensors import safe_open
 
     with safe_open(str(path), framework="pt") as f:
@@ -242,7 +255,8 @@ def _train(
 ) -> dict[str, Any]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    state_path, log_path = out / "train_state.safetensors", out / "log.jsonl"
+    state_dir, log_path = out / "train_state", out / "log.jsonl"
+    legacy_path = out / "train_state.safetensors"  # before policyprune.checkpoint
     if (out / "config.json").is_file():
         saved = json.loads((out / "config.json").read_text())["model"]
         if saved != model_cfg.to_dict():
@@ -255,9 +269,14 @@ def _train(
     model = model_cfg.build().train()
     ema = copy.deepcopy(model).eval().requires_grad_(False)
     opt = model.configure_optimizers(cfg.lr, cfg.weight_decay, cfg.betas)
-    step, before = 0, 0.0
-    if state_path.exists():
-        step = _load_state(state_path, model, ema, opt)
+    batches = BatchStream(StepBatches(data, cfg.batch_size, cfg.seed))
+    objects = {"model": model, "ema": ema, "optimizer": opt, "data": batches}
+    before = 0.0
+    if not state_dir.exists() and legacy_path.exists():  # convert, then resume as usual
+        batches.source.step = _load_legacy_state(legacy_path, model, ema, opt)
+        fit_state = {"step": batches.source.step, "steps": cfg.steps, "losses": []}
+        save_state(state_dir, objects, extra={"fit": fit_state})
+    if state_dir.exists():
         before = _minutes_so_far(out)
     schedule = model_cfg.schedule()
     meta = {
@@ -266,65 +285,72 @@ def _train(
         "n_train_windows": len(data.train),
         "threads": torch.get_num_threads(),
     }
-    t0, val_loss, last = time.time(), float("nan"), {}
+    t0, shown = time.time(), {"val": float("nan")}
+    gen: dict[str, torch.Generator] = {}
 
     def minutes() -> float:  # wall time over all (resumed) invocations
         return before + (time.time() - t0) / 60
 
-    def checkpoint(step: int, finished: bool) -> None:
-        _save_state(state_path, model, ema, opt, step, meta)
-        save_checkpoint(
-            out,
-            ema,
-            data.normalizer,
-            model_cfg,
-            {**meta, "step": step, "finished": finished, "train_minutes": minutes()},
-        )
+    def checkpoint(step: int, finished: bool) -> None:  # what downstream loads (EMA weights)
+        info = {**meta, "step": step, "finished": finished, "train_minutes": minutes()}
+        save_checkpoint(out, ema, data.normalizer, model_cfg, info)
 
     if max_minutes is not None and minutes() >= max_minutes:
         return json.loads((out / "config.json").read_text())  # time budget already spent
-    bar = step_bar("loss {task.fields[loss]:.4f} val(ema) {task.fields[val]:.4f}", enabled=progress)
-    task = bar.add_task("teacher", total=cfg.steps, completed=step, loss=float("nan"), val=val_loss)
-    with bar:
-        while step < cfg.steps:
-            for g in opt.param_groups:
-                g["lr"] = cfg.lr_at(step)
-            # Per-step seeds make a resumed run draw the same batches as an uninterrupted one.
-            rng = np.random.default_rng([cfg.seed, step])
-            gen = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
-            torch.manual_seed(cfg.seed + step)  # dropout
-            batch = data.batch(rng.integers(0, len(data.train), cfg.batch_size))
-            loss = diffusion_loss(model, schedule, batch, gen)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            step += 1
-            ema_update(ema, model, ema_decay(step, cfg.ema_power))
-            bar.update(task, completed=step, loss=float(loss.detach()))
-            if step % cfg.checkpoint_every == 0 or step == cfg.steps:
-                last = {
-                    "step": step,
-                    "loss": float(loss.detach()),
-                    "lr": cfg.lr_at(step - 1),
-                    "ema_decay": ema_decay(step, cfg.ema_power),
-                    "minutes": minutes(),
-                }
-                if data.val is not None:
-                    val_loss = _val_loss(ema, schedule, data, cfg.seed)
-                    last["val_loss_ema"] = val_loss
-                    bar.update(task, val=val_loss)
-                if cfg.eval_every and step % cfg.eval_every == 0:
-                    last.update(
-                        quick_eval(ema, data, model_cfg, cfg.eval_states, cfg.eval_nfe, states_path)
-                    )
-                checkpoint(step, step == cfg.steps)
-                with log_path.open("a") as f:
-                    f.write(json.dumps(last) + "\n")
-                bar.console.log(last)
-            if max_minutes is not None and minutes() > max_minutes:
-                checkpoint(step, False)
-                bar.console.log(f"time limit: stopped at step {step}; rerun to resume")
-                break
+
+    def start_step(step: int) -> None:
+        for g in opt.param_groups:
+            g["lr"] = cfg.lr_at(step)
+        # Per-step seeds: a resumed run draws the same noise as an uninterrupted one.
+        gen["now"] = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
+        torch.manual_seed(cfg.seed + step)  # dropout
+
+    def log(step: int, loss: float) -> None:
+        if step % cfg.checkpoint_every and step != cfg.steps:
+            return
+        last = {
+            "step": step,
+            "loss": loss,
+            "lr": cfg.lr_at(step - 1),
+            "ema_decay": ema_decay(step, cfg.ema_power),
+            "minutes": minutes(),
+        }
+        if data.val is not None:
+            shown["val"] = last["val_loss_ema"] = _val_loss(ema, schedule, data, cfg.seed)
+        if cfg.eval_every and step % cfg.eval_every == 0:
+            last.update(
+                quick_eval(ema, data, model_cfg, cfg.eval_states, cfg.eval_nfe, states_path)
+            )
+        checkpoint(step, step == cfg.steps)
+        with log_path.open("a") as f:
+            f.write(json.dumps(last) + "\n")
+        get_console().log(last)
+
+    def out_of_time(step: int) -> bool:
+        if max_minutes is None or minutes() <= max_minutes or step == cfg.steps:
+            return False
+        checkpoint(step, False)
+        get_console().log(f"time limit: stopped at step {step}; rerun to resume")
+        return True
+
+    fit(
+        model,
+        lambda batch: diffusion_loss(model, schedule, batch, gen["now"]),
+        batches,
+        opt,
+        cfg.steps,
+        before_step=[start_step],
+        after_step=[lambda step: ema_update(ema, model, ema_decay(step + 1, cfg.ema_power))],
+        callbacks=[log],
+        state={"model": model, "ema": ema},
+        checkpoint=state_dir,
+        checkpoint_every=cfg.checkpoint_every,
+        resume=True,
+        stop=out_of_time,
+        label="teacher",
+        progress=progress,
+        fields={"val": lambda: shown["val"]},
+    )
     return json.loads((out / "config.json").read_text())
 
 
