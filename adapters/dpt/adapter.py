@@ -103,8 +103,21 @@ class DPTAdapter(Adapter):
     # ---- shapes read off the module, so upstream instances work too ---------------------------
     @staticmethod
     def horizon(policy: nn.Module) -> int:
-        """Action-chunk length T (``pos_emb`` is (1, T, D))."""
-        return int(policy.pos_emb.shape[1])
+        """Action-chunk length T: ``policy.horizon`` (upstream and ours store it), else read
+        off ``pos_emb`` (1, T', D), whose T' is T + 1 in the encoder-only layout
+        (``time_as_cond=False``: the time token is the trunk's first token).
+
+        >>> from policyprune.adapters.dpt import TransformerForDiffusion
+        >>> m = TransformerForDiffusion(input_dim=2, output_dim=2, horizon=8, n_obs_steps=2,
+        ...     cond_dim=0, n_layer=1, n_head=2, n_emb=16, time_as_cond=False)
+        >>> DPTAdapter.horizon(m), tuple(m.pos_emb.shape)
+        (8, (1, 9, 16))
+        """
+        stored = getattr(policy, "horizon", None)
+        if isinstance(stored, int) and not isinstance(stored, bool) and stored >= 1:
+            return stored
+        tokens = int(policy.pos_emb.shape[1])
+        return tokens - (0 if getattr(policy, "time_as_cond", True) else 1)
 
     @staticmethod
     def uses_cond(policy: nn.Module) -> bool:

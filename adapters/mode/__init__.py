@@ -2,6 +2,7 @@
 (reference model + adapter)."""
 
 from .adapter import MoDEAdapter
+from .convert import to_reference
 from .model import GCDenoiser, MoDeDiT
 
-__all__ = ["GCDenoiser", "MoDEAdapter", "MoDeDiT"]
+__all__ = ["GCDenoiser", "MoDEAdapter", "MoDeDiT", "to_reference"]

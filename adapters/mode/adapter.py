@@ -29,6 +29,17 @@ in [0.001, 80] (MoDE's sampling range) at which the block's router selects exper
 experts of a block weigh as much as one dense MLP would, and an expert the router never picks adds
 nothing. Routing depends on sigma only, so these weights are data-free like the SVD score.
 
+Upstream's routing options (read off the modules: ``block.cond_router``,
+``inner_model.use_goal_in_routing``, ``block.shared_mlp``):
+
+- ``use_shared_expert=True``: the router scores ``num_experts - 1`` experts and picks
+  ``top_k - 1`` (:meth:`MoDEAdapter.top_k` is the router's ``top_k``, not the model's); the
+  always-on ``shared_mlp`` is scored too, as ``shared_mlp.up_proj.value/gate`` and
+  ``shared_mlp.down_proj`` with weight 1.
+- ``cond_router=False`` (routers read the tokens) or ``use_goal_in_routing=True`` (routers read
+  the goal): routing depends on the data, so no data-free frequency exists; every routed expert
+  then gets ``f_e = top_k / E`` (weights ``1 / E``: the experts together still weigh one MLP).
+
 Conditioning: ``{"state_images": (B, 2, obs_dim), "goal": (B, goal_seq_len, goal_dim)}`` (static
 camera token then gripper camera token, as CALVIN); the time is the raw EDM ``sigma`` (B,), > 0;
 the output is the wrapper's denoised action. MoDE has no sigma-independent encoder: the router
@@ -68,12 +79,18 @@ from policyprune.adapter import (
     get_submodule,
 )
 
+from .model import MoDeDiT
+
 SIGMA_MIN, SIGMA_MAX = 0.001, 80.0  # MoDE's EDM noise range
 ROUTING_GRID_POINTS = 100
 N_STATE_TOKENS = 2  # static camera, gripper camera
 ATTN = ("query", "key", "value")
 CONTAINER = "inner_model.blocks"
 DEPTH_ATTRS = ("n_layers", "num_layers")
+
+
+class ExportUnsupported(RuntimeError):
+    """An upstream MoDE reached ``torch.export``; the message says how to convert it."""
 
 
 def routing_sigmas(points: int = ROUTING_GRID_POINTS, dtype: torch.dtype = torch.float32) -> Tensor:
@@ -128,6 +145,34 @@ def _experts(block: nn.Module) -> list[nn.Module]:
     if isinstance(experts, nn.ModuleList):
         return list(experts)
     raise ValueError(f"block {type(block).__name__}: no `experts` ModuleDict/ModuleList")
+
+
+def shared_expert(block: nn.Module) -> nn.Module | None:
+    """The block's always-on ``shared_mlp`` (upstream's ``use_shared_expert``), else None."""
+    shared = getattr(block, "shared_mlp", None)
+    if isinstance(shared, nn.Module) and getattr(block, "use_shared_expert", True):
+        return shared
+    return None
+
+
+def routing_reads_data(policy: nn.Module, block: nn.Module) -> str | None:
+    """Why ``block``'s routing depends on more than sigma (tokens, goal), or None.
+
+    >>> from policyprune.adapters.mode.model import GCDenoiser, MoDeDiT
+    >>> m = GCDenoiser(MoDeDiT(obs_dim=4, goal_dim=4, device="cpu", goal_conditioned=True,
+    ...     action_dim=2, embed_dim=16, embed_pdrob=0.0, attn_pdrop=0.0, n_layers=1, n_heads=2,
+    ...     goal_seq_len=1, obs_seq_len=1, action_seq_len=3, state_dim=2, cond_router=False))
+    >>> routing_reads_data(m, m.inner_model.blocks[0])
+    'cond_router=False (the router reads the tokens)'
+    """
+    if not getattr(block, "cond_router", True):
+        return "cond_router=False (the router reads the tokens)"
+    router = getattr(block, "router", None)
+    if not getattr(router, "router_context_cond_only", True):
+        return "router_context_cond_only=False (the router reads tokens and condition)"
+    if getattr(policy.inner_model, "use_goal_in_routing", False):
+        return "use_goal_in_routing=True (the router reads the goal)"
+    return None
 
 
 def _block_problem(block: nn.Module) -> str | None:
@@ -188,14 +233,24 @@ class MoDEAdapter(Adapter):
             out[f"experts.expert_{e}.up_proj.value"] = value
             out[f"experts.expert_{e}.up_proj.gate"] = gate
             out[f"experts.expert_{e}.down_proj"] = down.weight  # (D, 4D)
+        shared = shared_expert(layer)
+        if shared is not None:
+            up, down = expert_projections(shared)
+            value, gate = up.weight.chunk(2, dim=0)  # 2 x (4D, D)
+            out["shared_mlp.up_proj.value"] = value
+            out["shared_mlp.up_proj.gate"] = gate
+            out["shared_mlp.down_proj"] = down.weight  # (D, 4D)
         return out
 
     def top_k(self, policy: nn.Module) -> int:
-        """Experts each token uses (``inner_model.top_k``, else the first router's)."""
+        """Routed experts each token uses: the first router's ``top_k`` (with a shared expert
+        that is the model's ``top_k - 1``), else ``inner_model.top_k`` less the shared one."""
         inner = policy.inner_model
-        k = getattr(inner, "top_k", None)
+        k = getattr(get_submodule(policy, f"{CONTAINER}.0.router"), "top_k", None)
         if not isinstance(k, int):
-            k = getattr(get_submodule(policy, f"{CONTAINER}.0.router"), "top_k", None)
+            k = getattr(inner, "top_k", None)
+            if isinstance(k, int) and getattr(inner, "use_shared_expert", False):
+                k -= 1
         if not isinstance(k, int) or k < 1:
             raise ValueError(f"{type(inner).__name__}: no int `top_k` (experts per token)")
         return k
@@ -215,11 +270,16 @@ class MoDEAdapter(Adapter):
 
         Computed from the modules (router logits' top-k: softmax and a positive temperature
         keep the order), so upstream instances work; equals a row of
-        ``MoDeDiT.expert_selection_frequency``.
+        ``MoDeDiT.expert_selection_frequency``. Routing that reads tokens or the goal
+        (:func:`routing_reads_data`) gives ``top_k / E`` for every expert.
         """
         sigmas = routing_sigmas() if sigmas is None else sigmas
         block = get_submodule(policy, f"{CONTAINER}.{index}")
         k = self.top_k(policy)
+        if routing_reads_data(policy, block) is not None:
+            # No data-free routing: every routed expert equally likely (see the module doc).
+            n = len(_experts(block))
+            return torch.full((n,), k / n)
         with torch.no_grad():
             logits = block.router.router(self.noise_embedding(policy, sigmas))  # (S, E)
             top = logits.topk(k, dim=-1).indices  # (S, k)
@@ -233,8 +293,8 @@ class MoDEAdapter(Adapter):
 
     def active_parameters(self, policy: nn.Module) -> int:
         """Parameters one eval-mode denoiser call reads when only the ``top_k`` routed experts
-        run: all of ``policy``'s parameters (shared ones once) less ``num_experts - top_k``
-        experts per block and less ``inner_model.gripper_embed`` (defined, never called: kept
+        run: all of ``policy``'s parameters (shared ones once) less ``E - k`` routed experts per
+        block (``E``, ``k``: the router's; an always-on ``shared_mlp`` counts) and less ``inner_model.gripper_embed`` (defined, never called: kept
         so checkpoints load). Experts of a block have equal sizes unless width-pruned; then
         the smallest ones are subtracted (an upper bound over routings).
 
@@ -260,7 +320,9 @@ class MoDEAdapter(Adapter):
         freq = self.block_selection_frequency(policy, block.index) / self.top_k(policy)  # (E,)
         weights: dict[str, float] = {}
         for name in names:
-            if name.startswith("experts.expert_"):
+            if name.startswith("shared_mlp."):
+                weights[name] = 1.0  # always on
+            elif name.startswith("experts.expert_"):
                 e = int(name.split(".")[1].removeprefix("expert_"))
                 weights[name] = float(freq[e])
             else:
@@ -281,7 +343,20 @@ class MoDEAdapter(Adapter):
         self.check_condition(cond)
         if not (isinstance(t, Tensor) and t.ndim == 1):
             t = as_time_tensor(t, sample.shape[0], sample.device).to(sample.dtype)
-        return policy({"state_images": cond["state_images"]}, sample, cond["goal"], t)  # (B, A, a)
+        args = ({"state_images": cond["state_images"]}, sample, cond["goal"], t)
+        if not torch.compiler.is_compiling() or isinstance(policy.inner_model, MoDeDiT):
+            return policy(*args)  # (B, A, a)
+        try:
+            return policy(*args)  # (B, A, a)
+        except Exception as err:
+            # Upstream's expert dispatch (`if mask.any(): out[mask] += ...`) cannot be traced.
+            raise ExportUnsupported(
+                f"{type(policy.inner_model).__name__} could not be traced for export "
+                f"({type(err).__name__}: {str(err).splitlines()[0][:200] if str(err) else ''}). "
+                "Upstream MoDE dispatches experts with data-dependent control flow; convert it "
+                "first: `policy = policyprune.adapters.mode.to_reference(policy)` (same weights, "
+                "checked output-equal) and export that"
+            ) from None
 
     # ---- shapes read off the module, so upstream instances work too ------------------------
     def action_shape(self, policy: nn.Module) -> tuple[int, ...]:

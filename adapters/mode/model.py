@@ -16,9 +16,17 @@ Structure (names are the ``state_dict`` paths)::
 
 Token order: ``[noise token c, goal, static, gripper, action_1 .. action_A]``.
 
-Routing depends on the noise level only: every block's router reads the noise embedding ``c``
-(the same tensor for all blocks, *not* the noise token's hidden state), so
-:meth:`MoDeDiT.router_probs` computes it for any sigma without running the blocks.
+Routing (upstream's options, all three modelled):
+
+- ``cond_router=True`` (default): every block's router reads the block condition ``c`` (the same
+  tensor for all blocks, *not* the noise token's hidden state), so :meth:`MoDeDiT.router_probs`
+  computes it for any sigma without running the blocks. ``cond_router=False``: each router reads
+  its block's tokens (after ``ln_2``), so routing is per token and data-dependent.
+- ``use_goal_in_routing=True``: the block condition is ``c + goal_emb(goal)`` (noise embedding
+  plus the un-positioned goal embedding); it conditions the attention input as well as the
+  router, as upstream. The noise token in the sequence stays ``c``. Needs ``goal_seq_len == 1``.
+- ``use_shared_expert=True``: one of the ``num_experts`` is an always-on ``shared_mlp`` (weight
+  1); the router picks ``top_k - 1`` of the other ``num_experts - 1`` (``experts.expert_0 ..``).
 
 Example:
     >>> import torch
@@ -252,22 +260,28 @@ class NoiseRouter(nn.Module):
 
 
 class MoDeBlock(nn.Module):
-    """One MoDE block: causal attention with the noise embedding, then a routed SwiGLU MoE.
+    """One MoDE block: causal attention with the block condition, then a routed SwiGLU MoE.
 
-    ``x = x + attn(ln_1(x) + c)``; ``x = ln_2(x)``; ``x = x + sum_e w_e * expert_e(x)``.
+    ``x = x + attn(ln_1(x) + c)``; ``x = ln_2(x)``; ``x = x + sum_e w_e * expert_e(x)``
+    (``+ shared_mlp(x)`` with ``use_shared_expert``).
 
     Note that ``ln_2`` normalises the residual stream itself (not a branch input): the block
     returns ``h + moe(h)`` with ``h = ln_2(x + attn)``, so it also resets the stream's scale
     (to about ``g``). Bypassing/dropping a block (``x -> x``) therefore also drops that
     normalisation; the next block then gets the incoming stream at its old scale.
 
-    Routing uses only ``c`` (B, 1, D), so in eval all tokens of a sample share their experts.
-    All experts are evaluated densely and weighted (unselected weights are exactly 0): this
-    keeps the graph free of data-dependent control flow, so it traces/exports.
+    Routing: with ``cond_router`` (default) the router reads only ``c`` (B, 1, D), so in eval
+    all tokens of a sample share their experts; without it the router reads the normalised
+    tokens ``h`` and picks per token. With ``use_shared_expert`` the router scores
+    ``num_experts - 1`` routed experts and picks ``top_k - 1`` of them; ``shared_mlp`` always
+    runs with weight 1 (upstream's layout: ``experts.expert_0 .. expert_{E-2}``, ``shared_mlp``).
+    All routed experts are evaluated densely and weighted (unselected weights are exactly 0):
+    this keeps the graph free of data-dependent control flow, so it traces/exports.
 
     In eval the last decisions are kept (plain attributes, not buffers; not set while
     tracing): ``last_topk_indices`` (B, k), ``last_router_probs`` (B, E),
-    ``last_expert_weights`` (B, E). In training they are per token: (B, T, k) / (B, T, E).
+    ``last_expert_weights`` (B, E), with ``k``/``E`` the router's. They are per token,
+    (B, T, k) / (B, T, E), in training and whenever ``cond_router`` is False.
 
     Call: ``block(x, c)`` with ``x`` (B, T, D) the residual stream, ``c`` (B, 1, D); returns
     (B, T, D).
@@ -275,6 +289,9 @@ class MoDeBlock(nn.Module):
     >>> blk = MoDeBlock(32, 4, attn_pdrop=0.0, mlp_pdrop=0.0).eval()
     >>> blk(torch.randn(2, 6, 32), torch.randn(2, 1, 32)).shape
     torch.Size([2, 6, 32])
+    >>> shared = MoDeBlock(32, 4, 0.0, 0.0, use_shared_expert=True)
+    >>> sorted(shared.experts), shared.router.num_experts, shared.router.top_k
+    (['expert_0', 'expert_1', 'expert_2'], 3, 1)
     """
 
     def __init__(
@@ -287,24 +304,48 @@ class MoDeBlock(nn.Module):
         top_k: int = 2,
         router_normalize: bool = True,
         use_argmax: bool = False,
+        cond_router: bool = True,
+        use_shared_expert: bool = False,
     ) -> None:
         super().__init__()
-        # Registration order fixes the state_dict order: ln_1, attn, ln_2, router, experts.
+        if use_shared_expert and not (top_k >= 2 and num_experts >= 2):
+            # Upstream's router would then pick 0 experts (a 0/0 weight normalisation).
+            raise ValueError(
+                "use_shared_expert=True: expected top_k >= 2 and num_experts >= 2 (one slot "
+                f"is the shared expert), got top_k={top_k}, num_experts={num_experts}"
+            )
+        routed, routed_k = (
+            (num_experts - 1, top_k - 1) if use_shared_expert else (num_experts, top_k)
+        )
+        self.cond_router = cond_router
+        self.use_shared_expert = use_shared_expert
+        # Registration order fixes the state_dict order: ln_1, attn, ln_2, router, experts,
+        # shared_mlp.
         self.ln_1 = RMSNorm(n_embd, eps=1e-6)
         self.attn = CausalSelfAttention(n_embd, n_heads, attn_pdrop)
         self.ln_2 = RMSNorm(n_embd, eps=1e-6)
         self.router = NoiseRouter(
-            n_embd, num_experts, top_k, normalize=router_normalize, use_argmax=use_argmax
+            n_embd, routed, routed_k, normalize=router_normalize, use_argmax=use_argmax
         )
         self.experts = nn.ModuleDict(
-            {f"expert_{i}": SwiGLUExpert(n_embd, mlp_pdrop) for i in range(num_experts)}
+            {f"expert_{i}": SwiGLUExpert(n_embd, mlp_pdrop) for i in range(routed)}
         )
+        if use_shared_expert:
+            self.shared_mlp = SwiGLUExpert(n_embd, mlp_pdrop)
         self.last_topk_indices: Tensor | None = None
         self.last_router_probs: Tensor | None = None
         self.last_expert_weights: Tensor | None = None
 
     def router_probs(self, c: Tensor) -> Tensor:
-        """Router probabilities (B, E) for noise embeddings ``c`` (B, D) or (B, 1, D)."""
+        """Router probabilities (B, E) for block conditions ``c`` (B, D) or (B, 1, D).
+
+        Only for ``cond_router`` blocks: a token router's decision needs the tokens.
+        """
+        if not self.cond_router:
+            raise ValueError(
+                "router_probs: this block routes on its tokens (cond_router=False), not on the "
+                "condition; run the model and read last_router_probs instead"
+            )
         if c.ndim == 3:
             c = c[:, 0]
         return self.router.probs(c)
@@ -312,13 +353,16 @@ class MoDeBlock(nn.Module):
     def forward(self, x: Tensor, c: Tensor) -> Tensor:
         x = x + self.attn(self.ln_1(x) + c)  # (B, T, D); c (B, 1, D) broadcast over tokens
         x = self.ln_2(x)  # (B, T, D): the stream itself is normalised
-        probs = self.router.probs(c)  # (B, 1, E)
-        if self.training:
-            # Upstream repeats c over the tokens and samples experts per token.
-            probs = probs.expand(-1, x.shape[1], -1)  # (B, T, E)
+        per_token = self.training or not self.cond_router
+        if self.cond_router:
+            probs = self.router.probs(c)  # (B, 1, E)
+            if self.training:
+                # Upstream repeats c over the tokens and samples experts per token.
+                probs = probs.expand(-1, x.shape[1], -1)  # (B, T, E)
+        else:
+            probs = self.router.probs(x)  # (B, T, E): upstream's token router
         idx, weights = self.router.select(probs)  # (B, 1|T, k), (B, 1|T, E)
         if not _tracing():
-            per_token = self.training
             self.last_topk_indices = (idx if per_token else idx[:, 0]).detach()
             self.last_router_probs = (probs if per_token else probs[:, 0]).detach()
             self.last_expert_weights = (weights if per_token else weights[:, 0]).detach()
@@ -327,6 +371,8 @@ class MoDeBlock(nn.Module):
         for e in range(self.router.num_experts):
             expert = self.experts[f"expert_{e}"]
             mixed = mixed + weights[..., e : e + 1] * expert(x)  # (B, T, D)
+        if self.use_shared_expert:
+            mixed = mixed + self.shared_mlp(x)  # always on, weight 1 (after the routed ones)
         return x + mixed
 
 
@@ -335,9 +381,11 @@ class MoDeDiT(nn.Module):
 
     Arguments are upstream's, with upstream's defaults. Options upstream has but this module
     does not implement raise ``NotImplementedError`` naming the field: ``use_proprio=True``,
-    ``use_custom_attn_mask=True``, ``goal_conditioned=False``, ``linear_output=False``,
-    ``cond_router=False``, ``use_goal_in_routing=True``, ``use_shared_expert=True`` and
-    ``causal=False`` (upstream stores ``causal`` but always uses causal attention).
+    ``use_custom_attn_mask=True``, ``goal_conditioned=False``, ``linear_output=False`` and
+    ``causal=False`` (upstream stores ``causal`` but always uses causal attention). The routing
+    options ``cond_router``, ``use_goal_in_routing`` and ``use_shared_expert`` are modelled (see
+    the module doc); ``use_goal_in_routing=True`` needs ``goal_seq_len == 1`` (upstream adds the
+    goal embedding to every token's condition and fails on broadcasting otherwise).
     ``init_style`` is accepted (``default``/``olmoe``/``switch_t``) and, as upstream, does not
     change the initialisation (upstream never applies its ``_init_weights``). ``device`` is
     recorded only; parameters are created on the current default device. ``state_dim`` only
@@ -396,9 +444,6 @@ class MoDeDiT(nn.Module):
             "use_custom_attn_mask": (use_custom_attn_mask, True),
             "goal_conditioned": (goal_conditioned, False),
             "linear_output": (linear_output, False),
-            "cond_router": (cond_router, False),
-            "use_goal_in_routing": (use_goal_in_routing, True),
-            "use_shared_expert": (use_shared_expert, True),
             "causal": (causal, False),
         }
         for name, (value, bad) in unsupported.items():
@@ -416,6 +461,11 @@ class MoDeDiT(nn.Module):
         ):
             if value < 1:
                 raise ValueError(f"{name}: expected >= 1, got {value}")
+        if use_goal_in_routing and goal_seq_len != 1:
+            raise ValueError(
+                "use_goal_in_routing=True: expected goal_seq_len == 1 (the goal embedding is "
+                f"added to the (B, 1, D) block condition), got goal_seq_len={goal_seq_len}"
+            )
 
         self.device = device
         self.obs_dim = obs_dim
@@ -431,6 +481,9 @@ class MoDeDiT(nn.Module):
         self.cond_mask_prob = goal_drop
         self.use_noise_token_as_input = use_noise_token_as_input
         self.init_style = init_style
+        self.cond_router = cond_router
+        self.use_goal_in_routing = use_goal_in_routing
+        self.use_shared_expert = use_shared_expert
 
         # Registration order fixes the state_dict order (own parameter pos_emb comes first).
         self.sigma_emb = nn.Linear(1, embed_dim)
@@ -453,6 +506,8 @@ class MoDeDiT(nn.Module):
                 top_k=top_k,
                 router_normalize=router_normalize,
                 use_argmax=use_argmax,
+                cond_router=cond_router,
+                use_shared_expert=use_shared_expert,
             )
             for _ in range(n_layers)
         )
@@ -487,36 +542,60 @@ class MoDeDiT(nn.Module):
         s = sigma.reshape(-1, 1).to(self.pos_emb.dtype).log() / 4  # (B, 1)
         return self.sigma_linear(self.sigma_emb(s)).unsqueeze(1)  # (B, 1, D)
 
-    def router_probs(self, sigma: Tensor) -> Tensor:
+    def routing_condition(self, sigma: Tensor, goals: Tensor | None = None) -> Tensor:
+        """The blocks' condition ``c`` (B, 1, D): the noise embedding, plus ``goal_emb(goals)``
+        with ``use_goal_in_routing`` (then ``goals`` (B, goal_dim) or (B, 1, goal_dim) is
+        required; eval semantics: no goal dropout)."""
+        c = self.sigma_embedding(sigma)  # (B, 1, D)
+        if not self.use_goal_in_routing:
+            return c
+        if goals is None:
+            raise ValueError(
+                "goals: required with use_goal_in_routing=True (the routers read the goal)"
+            )
+        if goals.ndim == 2:
+            goals = goals.unsqueeze(1)  # (B, 1, goal_dim)
+        return c + self.goal_emb(goals)  # (B, 1, D)
+
+    def router_probs(self, sigma: Tensor, goals: Tensor | None = None) -> Tensor:
         """Router probabilities per block for noise levels ``sigma`` (B,): (n_blocks, B, E).
 
-        Cheap: routers read only the noise embedding, so no block is run. Iterates the current
-        ``blocks`` (a pruned list gives fewer rows).
+        Cheap: the routers read only the block condition, so no block is run. Iterates the
+        current ``blocks`` (a pruned list gives fewer rows). ``E`` is the routed experts (the
+        shared one is not scored). Raises for ``cond_router=False`` (token routing).
         """
-        c = self.sigma_embedding(sigma)  # (B, 1, D)
+        c = self.routing_condition(sigma, goals)  # (B, 1, D)
         return torch.stack([blk.router_probs(c) for blk in self.blocks])  # (L, B, E)
 
-    def expert_routing(self, sigma: Tensor) -> tuple[Tensor, Tensor]:
+    @property
+    def routed_top_k(self) -> int:
+        """Experts the router picks per token: ``top_k``, less one with a shared expert."""
+        return self.top_k - int(self.use_shared_expert)
+
+    def expert_routing(self, sigma: Tensor, goals: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Eval-mode (top-k) routing for ``sigma`` (B,): indices and normalised weights (L, B, k).
 
         Indices are highest-probability first; the weights are the chosen probabilities
-        renormalised (if ``router_normalize``), i.e. what the eval forward uses.
+        renormalised (if ``router_normalize``), i.e. what the eval forward uses. ``k`` is
+        :attr:`routed_top_k`.
         """
-        probs = self.router_probs(sigma)  # (L, B, E)
-        idx = probs.topk(self.top_k, dim=-1).indices  # (L, B, k)
+        probs = self.router_probs(sigma, goals)  # (L, B, E)
+        idx = probs.topk(self.routed_top_k, dim=-1).indices  # (L, B, k)
         w = probs.gather(-1, idx)  # (L, B, k)
         if self.blocks and self.blocks[0].router.normalize:
             w = w / w.sum(dim=-1, keepdim=True)
         return idx, w
 
-    def expert_selection_frequency(self, sigmas: Tensor) -> Tensor:
-        """Fraction of the noise levels ``sigmas`` (S,) for which each expert is chosen: (L, E).
+    def expert_selection_frequency(self, sigmas: Tensor, goals: Tensor | None = None) -> Tensor:
+        """Fraction of the noise levels ``sigmas`` (S,) for which each routed expert is chosen:
+        (L, E).
 
-        Eval-mode top-k; rows sum to ``top_k``. Useful to weight expert matrices over a
-        sampler's sigma schedule.
+        Eval-mode top-k; rows sum to :attr:`routed_top_k`. Useful to weight expert matrices
+        over a sampler's sigma schedule.
         """
-        idx, _ = self.expert_routing(sigmas)  # (L, S, k)
-        hot = torch.zeros(*idx.shape[:2], self.num_experts, device=idx.device)  # (L, S, E)
+        idx, _ = self.expert_routing(sigmas, goals)  # (L, S, k)
+        n_routed = self.num_experts - int(self.use_shared_expert)
+        hot = torch.zeros(*idx.shape[:2], n_routed, device=idx.device)  # (L, S, E)
         hot.scatter_(-1, idx, 1.0)
         return hot.mean(dim=1)  # (L, E)
 
@@ -564,9 +643,14 @@ class MoDeDiT(nn.Module):
             parts.insert(0, c)
         x = torch.cat(parts, dim=1)  # (B, T, D), T = 1 + G + N_obs + A
 
+        cond = c
+        if self.use_goal_in_routing:
+            # Upstream adds the (masked) goal embedding, without position, to the condition of
+            # every block: router input and attention input alike.
+            cond = c + goal_embed  # (B, 1, D)
         # Iterate the list itself: pruning replaces it with a shorter one.
         for block in self.blocks:
-            x = block(x, c)  # (B, T, D)
+            x = block(x, cond)  # (B, T, D)
         x = self.ln(x)  # (B, T, D)
         return self.out(x[:, -a:])  # (B, A, action_dim)
 
