@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import copy
-import json
 import subprocess
 import sys
 
@@ -12,7 +11,7 @@ import torch
 from torch import nn
 
 import policyprune as pp
-from conftest import FIXTURES, tiny_dpt
+from conftest import tiny_dpt, upstream_case
 from policyprune.adapter import Adapter, split_packed_qkv
 from policyprune.adapters.dpt import DPTAdapter, TransformerForDiffusion
 from policyprune.generic import GenericAdapter
@@ -50,10 +49,7 @@ def test_dpt_discovery_with_transformer_condition_encoder():
 
 @pytest.mark.parametrize("case", ["pusht_lowdim_paper", "pusht_image_paper"])
 def test_dpt_discovery_at_paper_config(case):
-    path = FIXTURES / "dpt" / case / "case.json"
-    if not path.exists():
-        pytest.skip(f"shared fixtures not found at {path}")
-    kwargs = json.loads(path.read_text())["kwargs"]
+    kwargs = upstream_case("dpt", case)["kwargs"]
     m = TransformerForDiffusion(**kwargs)
     adapter = pp.get_adapter(m)
     (dec,) = adapter.block_groups(m)
@@ -210,6 +206,7 @@ def test_split_packed_qkv_rejects_bad_shape():
         split_packed_qkv(torch.zeros(4, 2), "attn")
 
 
+@pytest.mark.slow
 def test_import_policyprune_is_lean():
     code = (
         "import sys, policyprune, policyprune.adapters.dpt;"

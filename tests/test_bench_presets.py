@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import json
-
 import pytest
 import torch
 
-from conftest import FIXTURES
+from conftest import upstream_case
 from policyprune.adapters.dpt.presets import PRESETS, PUSHT_IMAGE, PUSHT_LOWDIM, PushTObsEncoder
 from policyprune.cli import discover_presets
 
@@ -16,8 +14,7 @@ from policyprune.cli import discover_presets
     ("kwargs", "case"), [(PUSHT_IMAGE, "pusht_image_paper"), (PUSHT_LOWDIM, "pusht_lowdim_paper")]
 )
 def test_denoiser_kwargs_are_the_fixture_configs(kwargs, case):
-    fixture = json.loads((FIXTURES / "dpt" / case / "case.json").read_text())
-    assert kwargs == fixture["kwargs"]
+    assert kwargs == upstream_case("dpt", case)["kwargs"]
 
 
 def test_dp_t_components_and_param_counts():
@@ -32,6 +29,7 @@ def test_dp_t_components_and_param_counts():
     assert tuple(enc.graph.example_inputs(3)["image"].shape) == (3, 2, 3, 96, 96)
 
 
+@pytest.mark.slow
 def test_obs_encoder_output_is_the_denoisers_condition():
     enc = PushTObsEncoder().eval()
     pos = torch.rand(2, 2, 2)

@@ -1,8 +1,8 @@
 """Tests of the DP-T re-implementation against the upstream reference fixtures and its contracts.
 
-The fixtures (``shared/fixtures/upstream/dpt/<case>/``) hold the upstream state_dict layout of each
-case and, for the small ones, random weights plus inputs/outputs of three draws made with the
-upstream code. Tests that need them skip with a reason when the folder is absent.
+The fixtures (``tests/fixtures/upstream/dpt/<case>/``, committed) hold the upstream state_dict
+layout of each case and, for the small ones, random weights plus inputs/outputs of three draws made
+with the upstream code. The cases are listed here, so a missing fixture fails its test.
 """
 
 from __future__ import annotations
@@ -15,11 +15,13 @@ import pytest
 import torch
 from torch import nn
 
+from conftest import UPSTREAM
 from policyprune.adapters.dpt.model import SinusoidalPosEmb, TransformerForDiffusion
 
-FIXTURES = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures" / "upstream"
-DPT_DIR = FIXTURES / "dpt"
-NO_FIXTURES = f"upstream fixtures not found at {DPT_DIR}"
+DPT_DIR = UPSTREAM / "dpt"
+# Every case, named (not globbed): a case missing from the fixtures fails instead of vanishing.
+PAPER_CASES = ["pusht_image_paper", "pusht_lowdim_paper"]
+SMALL_CASES = ["small_causal", "small_cond_encoder"]  # these also hold weights and io draws
 PAPER_PARAM_COUNTS = {"pusht_lowdim_paper": 8_965_122, "pusht_image_paper": 8_975_362}
 
 # Small config used by the fixture-free tests (same shape family as dpt/small_causal).
@@ -42,20 +44,12 @@ SMALL = {
 
 
 # ---- helpers ----------------------------------------------------------------------------------
-def _case_dirs() -> list[Any]:
-    if not DPT_DIR.is_dir():
-        return [pytest.param(None, id="no-fixtures", marks=pytest.mark.skip(reason=NO_FIXTURES))]
-    dirs = sorted(p for p in DPT_DIR.iterdir() if (p / "case.json").is_file())
-    return [pytest.param(d, id=d.name) for d in dirs]
+def _case_dirs() -> list:
+    return [pytest.param(DPT_DIR / name, id=name) for name in PAPER_CASES + SMALL_CASES]
 
 
-def _small_case_dirs() -> list[Any]:
-    out = []
-    for p in _case_dirs():
-        d = p.values[0]
-        if d is None or (d / "weights.safetensors").is_file():
-            out.append(p)
-    return out or [pytest.param(None, id="no-small", marks=pytest.mark.skip(reason=NO_FIXTURES))]
+def _small_case_dirs() -> list:
+    return [pytest.param(DPT_DIR / name, id=name) for name in SMALL_CASES]
 
 
 def _case(d: Path) -> dict[str, Any]:
@@ -162,6 +156,7 @@ def test_python_int_timestep_equals_0d_tensor(case_dir: Path) -> None:
     torch.testing.assert_close(from_batch, from_tensor, rtol=0, atol=0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case_dir", _small_case_dirs())
 def test_torch_export_matches_eager(case_dir: Path) -> None:
     model, io = _loaded(case_dir)
@@ -177,6 +172,7 @@ def test_torch_export_matches_eager(case_dir: Path) -> None:
             torch.testing.assert_close(got, io[f"out{i}"], rtol=0, atol=_case(case_dir)["atol"])
 
 
+@pytest.mark.slow
 def test_torch_export_dynamic_batch_and_encoder_only() -> None:
     batch = torch.export.Dim("batch", min=1, max=64)
     for model in (_small(), _small(cond_dim=0, time_as_cond=False, obs_as_cond=False)):
@@ -399,3 +395,8 @@ def test_cond_given_to_unconditioned_model_raises() -> None:
     model = TransformerForDiffusion(**{**SMALL, "cond_dim": 0, "obs_as_cond": False})
     with pytest.raises(ValueError, match="cond"):
         model(torch.zeros(1, 8, 2), 0, torch.zeros(1, 2, 10))
+
+
+def test_every_vendored_dpt_case_is_tested() -> None:
+    """The fixture folder holds exactly the listed cases: no untested data, none missing."""
+    assert sorted(p.name for p in DPT_DIR.iterdir()) == sorted(PAPER_CASES + SMALL_CASES)

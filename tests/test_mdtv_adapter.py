@@ -1,53 +1,26 @@
-"""MDT-V adapter: discovery, structural match, gate invariants, hoisted encoder, bad input."""
+"""MDT-V adapter: discovery, structural match, gate invariants, hoisted encoder, bad input.
+
+The contract MDT-V shares with MoDE (keep-all, finalize, removal, bad schemes, presets,
+distillation) is tested once for both in ``test_edm_family_adapters.py``.
+"""
 
 from __future__ import annotations
 
 import copy
-import json
 
 import pytest
 import torch
 from torch import nn
 
 import policyprune as pp
-from conftest import FIXTURES
+from conftest import randomize_gate_logits, upstream_case
+from conftest import tiny_mdtv as tiny
 from policyprune.adapters.mdtv import MDTVAdapter
 from policyprune.adapters.mdtv.model import GCDenoiser, MDTVTransformer
 from policyprune.prune.scheme import plan_scheme
 from policyprune.prune.scoring import svd_residual
 
-PAPER = FIXTURES / "mdtv" / "calvin_paper" / "case.json"
 E3D3 = {"encoder": "3:4", "decoder": "3:4"}
-
-
-def tiny(n_enc: int = 2, n_dec: int = 2, seed: int = 0, dropout: float = 0.0) -> GCDenoiser:
-    """A width-32 MDT-V (CALVIN options: modality encoder, MLP goal, AdaLN) in its wrapper."""
-    torch.manual_seed(seed)
-    inner = MDTVTransformer(
-        obs_dim=16,
-        goal_dim=12,
-        device="cpu",
-        n_obs_token=3,
-        goal_conditioned=True,
-        action_dim=7,
-        proprio_dim=8,
-        embed_dim=32,
-        embed_pdrob=dropout,
-        attn_pdrop=dropout,
-        resid_pdrop=dropout,
-        mlp_pdrop=dropout,
-        n_dec_layers=n_dec,
-        n_enc_layers=n_enc,
-        n_heads=4,
-        goal_seq_len=1,
-        obs_seq_len=1,
-        action_seq_len=10,
-        goal_drop=dropout,
-        use_ada_conditioning=True,
-        use_modality_encoder=True,
-        use_mlp_goal=True,
-    )
-    return GCDenoiser(inner, sigma_data=0.5)
 
 
 def inputs(m, batch=3, seed=0):
@@ -61,13 +34,6 @@ def call(m, inp, prepared=False):
             m, inp.sample, inp.t, adapter.prepare_condition(m, inp.cond)
         )
     return adapter.denoise(m, inp.sample, inp.t, inp.cond)
-
-
-def randomize_logits(gates, seed=1):
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for logit in gates.logits:
-            logit.copy_(torch.randn(logit.shape, generator=g))
 
 
 def upstream_like(m: GCDenoiser) -> nn.Module:
@@ -114,9 +80,7 @@ def test_discovery_groups_paths_and_matrices():
 
 
 def test_discovery_at_paper_config():
-    if not PAPER.exists():
-        pytest.skip(f"shared fixtures not found at {PAPER}")
-    case = json.loads(PAPER.read_text())
+    case = upstream_case("mdtv", "calvin_paper")
     torch.manual_seed(0)
     m = GCDenoiser(MDTVTransformer(**case["kwargs"]), **case["wrapper"]["kwargs"]).eval()
     adapter = pp.get_adapter(m)
@@ -219,52 +183,6 @@ def test_svd_score_is_the_sum_over_the_listed_matrices_and_ignores_adaln():
 
 
 # ---- gate invariants ------------------------------------------------------------------------
-@pytest.mark.parametrize("prepared", [False, True])
-@pytest.mark.parametrize("training", [False, True])
-def test_keep_all_is_bit_identical_to_the_original(training, prepared):
-    m = tiny(dropout=0.2).train(training)  # dropout and goal dropout in training
-    inp = inputs(m)
-    torch.manual_seed(0)
-    ref = call(m, inp, prepared)
-    gates = pp.insert_gates(m, pp.PruneConfig(scheme={"encoder": "1:2", "decoder": "1:2"}))
-    with gates.forced("all"):
-        torch.manual_seed(0)
-        out = call(m, inp, prepared)
-    assert torch.equal(ref, out)
-    if training:  # the seed matters, so the comparison above is not vacuous
-        torch.manual_seed(1)
-        assert not torch.equal(call(m, inp, prepared), ref)
-
-
-@pytest.mark.parametrize(
-    "depth, scheme",
-    [
-        ((2, 2), {"encoder": "1:2", "decoder": "1:2"}),
-        ((2, 2), "1:2"),
-        ((2, 2), {"decoder": "1:2"}),
-        ((4, 4), E3D3),
-        ((4, 4), {"encoder": "1:4", "decoder": [(1, 2), (1, 2)]}),
-    ],
-)
-def test_finalize_equals_the_eval_mode_hard_gated_model(depth, scheme):
-    m = tiny(*depth).eval()
-    gates = pp.insert_gates(m, pp.PruneConfig(scheme=scheme))
-    randomize_logits(gates)
-    inp = inputs(m)
-    gated, gated_prepared = call(m, inp), call(m, inp, prepared=True)
-    torch.testing.assert_close(gated_prepared, gated, rtol=0, atol=0)
-    expect = pp.prune.gate_result(m).kept
-    pruned, result = pp.finalize(m)
-    assert result.kept == expect and result.adapter == "mdtv"
-    assert len(pruned.inner_model.encoder.blocks) == len(result.kept["encoder"])
-    assert len(pruned.inner_model.decoder.blocks) == len(result.kept["decoder"])
-    if "encoder" not in scheme and isinstance(scheme, dict):
-        assert result.kept["encoder"] == list(range(depth[0]))  # not pruned
-    torch.testing.assert_close(call(pruned.eval(), inp), gated, rtol=0, atol=0)
-    torch.testing.assert_close(call(pruned, inp, prepared=True), gated, rtol=0, atol=0)
-    assert len(m.inner_model.encoder.blocks) == depth[0] and not hasattr(m, "prune_gates")
-
-
 def test_dropping_a_block_is_its_identity_on_the_residual_stream():
     m = tiny().eval()
     inp = inputs(m)
@@ -329,7 +247,7 @@ def test_encoder_runs_once_per_chunk_and_matches_plain_calls(gated):
     m = tiny().eval()
     adapter = MDTVAdapter()
     if gated:
-        randomize_logits(pp.insert_gates(m, pp.PruneConfig(scheme="1:2")))
+        randomize_gate_logits(pp.insert_gates(m, pp.PruneConfig(scheme="1:2")))
     calls = []
     handle = m.inner_model.encoder.register_forward_hook(lambda *_: calls.append(1))
     base = inputs(m, batch=2)
@@ -373,32 +291,6 @@ def test_modality_routes_the_goal_and_is_optional():
     assert scalar.shape == (1, 10, 7)
 
 
-# ---- removal --------------------------------------------------------------------------------
-def test_removal_equals_model_built_with_those_blocks_and_updates_depth_attributes():
-    m = tiny(4, 4).eval()
-    m.inner_model.n_enc_layers = 4  # a variant that records its depth
-    m.inner_model.decoder.n_layers = 4
-    adapter = pp.get_adapter(m)
-    keep = {"encoder": [1, 3], "decoder": [0]}
-    ref = tiny(2, 1, seed=9).eval()
-    state = m.state_dict()
-    for group, kept in keep.items():
-        for new, old in enumerate(kept):
-            prefix = f"inner_model.{group}.blocks.{old}."
-            for k, v in list(state.items()):
-                if k.startswith(prefix):
-                    state[f"inner_model.{group}.blocks.{new}.{k[len(prefix) :]}"] = v
-    ref.load_state_dict({k: v for k, v in state.items() if k in ref.state_dict()}, strict=True)
-    for g in adapter.block_groups(m):
-        adapter.remove_blocks(m, g, keep[g.name])
-    assert isinstance(m.inner_model.encoder.blocks, nn.ModuleList)
-    assert m.inner_model.n_enc_layers == 2 and m.inner_model.decoder.n_layers == 1
-    assert [len(g) for g in adapter.block_groups(m)] == [2, 1]
-    inp = inputs(m)
-    torch.testing.assert_close(call(m, inp), call(ref, inp), rtol=0, atol=0)
-    torch.testing.assert_close(call(m, inp, prepared=True), call(ref, inp), rtol=0, atol=0)
-
-
 # ---- bad input ------------------------------------------------------------------------------
 def test_bad_input_names_the_field():
     m = tiny().eval()
@@ -426,56 +318,3 @@ def test_bad_input_names_the_field():
         adapter.denoise_prepared(m, inp.sample, -inp.t, adapter.prepare_condition(m, inp.cond))
     with pytest.raises(ValueError, match=r"state\['state_images'\]: expected shape \(\*, 3, 16\)"):
         adapter.denoise(m, inp.sample, inp.t, {**inp.cond, "state_images": torch.randn(3, 2, 16)})
-
-
-@pytest.mark.parametrize(
-    "scheme, message",
-    [
-        ("3:4", r"scheme '3:4' for block group 'encoder': M=4 must divide the group's 2 blocks"),
-        ({"encoder": "1:2", "decoder": "3:4"}, r"for block group 'decoder': M=4 must divide"),
-        ({"blocks": "1:2"}, r"block groups \['blocks'\] are not in this model"),
-        ("D3/1-2", r"the name says depth 3"),
-    ],
-)
-def test_schemes_that_do_not_tile_a_group_are_refused(scheme, message):
-    m = tiny()
-    with pytest.raises(ValueError, match=message):
-        pp.insert_gates(m, pp.PruneConfig(scheme=scheme))
-    assert not hasattr(m, "prune_gates")
-
-
-def test_presets_is_a_dict():
-    presets = MDTVAdapter().presets()
-    assert isinstance(presets, dict) and all(callable(v) for v in presets.values())
-
-
-# ---- distillation ---------------------------------------------------------------------------
-def test_distillation_loss_decreases_on_a_toy_batch():
-    distill = pytest.importorskip("policyprune.distill", reason="policyprune.distill not available")
-    schedules = pytest.importorskip("policyprune.sampling.schedules", reason="policyprune.sampling.schedules missing")
-    teacher = tiny().eval()
-    student = copy.deepcopy(teacher)
-    pp.apply_prune(student, pp.selection_result(student, {"encoder": "1:2", "decoder": "1:2"}))
-    student.eval()  # deterministic loss for a given draw
-    d = distill.ConsistencyDistiller(
-        teacher,
-        student,
-        schedules.EDMSchedule.exponential(10),
-        config=distill.DistillConfig(seed=0),
-    )
-    assert d.adapter.name == "mdtv"
-    inp = inputs(teacher, batch=8, seed=1)
-    batch = {"action": inp.sample.clamp(-1, 1), "cond": inp.cond}
-
-    def fixed_draw_loss():
-        d.draws = 0  # the same grid positions and noise each time
-        with torch.no_grad():
-            return sum(float(d.loss(batch)) for _ in range(3)) / 3
-
-    before = fixed_draw_loss()
-    opt = torch.optim.Adam(student.parameters(), lr=1e-3)
-    for _ in range(20):
-        opt.zero_grad()
-        d.loss(batch).backward()
-        opt.step()
-    assert fixed_draw_loss() < 0.85 * before

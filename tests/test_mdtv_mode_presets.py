@@ -9,16 +9,12 @@ import json
 import pytest
 import torch
 
-from conftest import FIXTURES
+from conftest import upstream_case
 from policyprune.adapter import Adapter
 from policyprune.adapters.mdtv import presets as mdtv_presets
 from policyprune.adapters.mdtv.adapter import MDTVAdapter
 from policyprune.adapters.mode import presets as mode_presets
 from policyprune.cli import discover_presets, main
-
-
-def fixture(family: str, case: str) -> dict:
-    return json.loads((FIXTURES / family / case / "case.json").read_text())
 
 
 @pytest.mark.parametrize(
@@ -31,7 +27,7 @@ def fixture(family: str, case: str) -> dict:
     ],
 )
 def test_kwargs_are_the_fixture_configs(kwargs, family, case):
-    data = fixture(family, case)
+    data = upstream_case(family, case)
     assert kwargs == data["kwargs"]
     assert data["wrapper"]["kwargs"] == {"sigma_data": 0.5}
 
@@ -58,12 +54,13 @@ def mdtv_spec():
     return mdtv_presets.PRESETS["mdt-v"]()
 
 
+@pytest.mark.slow
 def test_mdtv_components_params_and_encoder_outputs(mdtv_spec):
     spec = mdtv_spec
     check_teacher(spec)
     assert (
         sum(p.numel() for p in spec.policy.parameters())
-        == fixture("mdtv", "calvin_paper")["param_count"]
+        == upstream_case("mdtv", "calvin_paper")["param_count"]
     )  # Table 1: DT 22.52 M
     names = [c.name for c in spec.components()]
     assert names == [
@@ -113,6 +110,7 @@ def test_mdtv_sampler_encodes_once_per_chunk(mdtv_spec):
     assert (prep.role, prep.calls, den.calls) == ("prepare", 1, 10)
 
 
+@pytest.mark.slow
 def test_analyze_mdtv_cli(tmp_path):
     out = tmp_path / "mdtv.json"
     args = ["analyze", "mdt-v", "--backend", "torch", "--repeats", "2", "--warmup", "0"]
@@ -135,7 +133,7 @@ def test_mode_components_params_and_encoder_outputs(mode_spec):
     spec = mode_spec
     check_teacher(spec)
     total = sum(p.numel() for p in spec.policy.parameters())
-    assert total == fixture("mode", "calvin_paper")["param_count"]
+    assert total == upstream_case("mode", "calvin_paper")["param_count"]
     comps = spec.components()
     assert [c.name for c in comps] == [
         "image encoder (ResNet-50 stand-in)",

@@ -1,18 +1,19 @@
 """MDT-V re-implementation vs the upstream reference fixtures (names, shapes, numbers), plus API.
 
-Fixtures: ``shared/fixtures/upstream/mdtv/<case>/`` next to the repository (see its README).
+Fixtures: ``tests/fixtures/upstream/mdtv/<case>/`` (committed; see its README). A missing file
+fails the test that reads it.
 """
 
 from __future__ import annotations
 
 import inspect
 import json
-from pathlib import Path
 
 import pytest
 import torch
 from torch import nn
 
+from conftest import UPSTREAM
 from policyprune.adapters.mdtv.model import (
     GCDenoiser,
     MDTVDecoderBlock,
@@ -21,13 +22,8 @@ from policyprune.adapters.mdtv.model import (
     UnsupportedOptionError,
 )
 
-FIXTURES = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures" / "upstream"
-MDTV = FIXTURES / "mdtv"
+MDTV = UPSTREAM / "mdtv"
 CASES = ["small", "calvin_paper"]
-
-needs_fixtures = pytest.mark.skipif(
-    not (MDTV / "small" / "case.json").is_file(), reason=f"upstream fixtures not found at {MDTV}"
-)
 
 
 def _case(name: str) -> dict:
@@ -43,16 +39,12 @@ def _build(name: str) -> GCDenoiser:
 @pytest.fixture(scope="module")
 def built() -> dict[str, GCDenoiser]:
     """Each case built once (the paper case has 22.5M parameters)."""
-    if not (MDTV / "small" / "case.json").is_file():
-        pytest.skip(f"upstream fixtures not found at {MDTV}")
     return {name: _build(name) for name in CASES}
 
 
 @pytest.fixture(scope="module")
 def small() -> tuple[GCDenoiser, dict[str, torch.Tensor], dict]:
     """The small case with the upstream weights loaded strictly, in eval mode, and its io."""
-    if not (MDTV / "small" / "weights.safetensors").is_file():
-        pytest.skip(f"small-case weights not found under {MDTV}")
     from safetensors.torch import load_file
 
     model = _build("small").eval()
@@ -73,7 +65,6 @@ def _draw(io: dict, case: dict, i: int) -> tuple[dict, torch.Tensor, torch.Tenso
 # ---- names, shapes, counts ------------------------------------------------------------------
 
 
-@needs_fixtures
 @pytest.mark.parametrize("name", CASES)
 def test_state_dict_matches_upstream(built: dict[str, GCDenoiser], name: str) -> None:
     model = built[name]
@@ -84,7 +75,6 @@ def test_state_dict_matches_upstream(built: dict[str, GCDenoiser], name: str) ->
     assert len(wrapper_ref) == _case(name)["state_dict_entries"]
 
 
-@needs_fixtures
 @pytest.mark.parametrize("name", CASES)
 def test_param_count(built: dict[str, GCDenoiser], name: str) -> None:
     expected = _case(name)["param_count"]
@@ -93,7 +83,6 @@ def test_param_count(built: dict[str, GCDenoiser], name: str) -> None:
         assert expected == 22_517_767
 
 
-@needs_fixtures
 def test_constructor_accepts_exactly_upstream_kwargs() -> None:
     params = inspect.signature(MDTVTransformer.__init__).parameters
     names = set(params) - {"self"}
@@ -110,7 +99,6 @@ def test_constructor_accepts_exactly_upstream_kwargs() -> None:
     assert params["obs_dim"].default is inspect.Parameter.empty
 
 
-@needs_fixtures
 def test_structure(built: dict[str, GCDenoiser]) -> None:
     inner = built["calvin_paper"].inner_model
     assert isinstance(inner.encoder.blocks, nn.ModuleList)
@@ -123,7 +111,6 @@ def test_structure(built: dict[str, GCDenoiser]) -> None:
 # ---- numbers --------------------------------------------------------------------------------
 
 
-@needs_fixtures
 @pytest.mark.parametrize("i", [0, 1, 2])
 def test_parity_with_upstream(small, i: int) -> None:
     model, io, case = small
@@ -141,7 +128,6 @@ def test_parity_with_upstream(small, i: int) -> None:
     torch.testing.assert_close(action * c_in[:, None, None], io[f"inner_in{i}.action"])
 
 
-@needs_fixtures
 def test_modality_routing_matters(small) -> None:
     """Swapping the modality must break parity, so the goal MLP choice is really checked."""
     model, io, case = small
@@ -158,7 +144,6 @@ def test_modality_routing_matters(small) -> None:
     torch.testing.assert_close(missing, io["inner_out1"], atol=case["atol"], rtol=0)
 
 
-@needs_fixtures
 def test_encode_once_then_decode_equals_forward(small) -> None:
     model, io, case = small
     state, action, goal, sigma = _draw(io, case, 2)
@@ -175,7 +160,6 @@ def test_encode_once_then_decode_equals_forward(small) -> None:
             )
 
 
-@needs_fixtures
 def test_goal_given_as_2d_or_per_frame(small) -> None:
     model, io, case = small
     state, action, goal, sigma = _draw(io, case, 0)
@@ -183,8 +167,14 @@ def test_goal_given_as_2d_or_per_frame(small) -> None:
         ref = model(state, action, goal, sigma)
         flat = model(state, action, goal[:, 0], sigma)  # (B, goal_dim)
         per_frame = model(state, action, goal.repeat(1, 3, 1) + torch.arange(3.0)[:, None], sigma)
+        other = model(state, action, goal + 1.0, sigma)  # what frame 1's goal alone gives
     assert torch.equal(flat, ref)
-    assert torch.equal(per_frame, ref)  # the first of 3 per-frame goals is used
+    # The first of 3 per-frame goals is used. Not bit-equal: the goal embedding multiplies a
+    # (B*3, D) matrix instead of (B, D), and the CPU GEMM picks another kernel (other summation
+    # order) for that shape. 1e-6 is ~8 float32 ulps at |out| ~ 1.2 (seen: 1.2e-7), while using
+    # another frame's goal moves the output by ~0.2, as `other` checks.
+    torch.testing.assert_close(per_frame, ref, rtol=0, atol=1e-6)
+    assert float((other - ref).abs().max()) > 1e-2
 
 
 def test_uncond_zeroes_the_goal() -> None:
@@ -293,6 +283,7 @@ class _FixedModality(nn.Module):
         return self.denoiser(state, action, goal, sigma)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("modality", ["lang", "vis"])
 def test_torch_export(modality: str) -> None:
     model = _FixedModality(_tiny().eval(), modality)

@@ -1,9 +1,12 @@
-"""MoDE adapter: discovery, expert-weighted scores, identity semantics, gate invariants."""
+"""MoDE adapter: discovery, expert-weighted scores, identity semantics, gate invariants.
+
+The contract MoDE shares with MDT-V (keep-all, finalize, removal, bad schemes, presets,
+distillation) is tested once for both in ``test_edm_family_adapters.py``.
+"""
 
 from __future__ import annotations
 
 import copy
-import json
 import math
 
 import pytest
@@ -11,41 +14,15 @@ import torch
 from torch import nn
 
 import policyprune as pp
-from conftest import FIXTURES
+from conftest import randomize_gate_logits, upstream_case
+from conftest import tiny_mode as tiny
 from policyprune.adapters.mode import MoDEAdapter
 from policyprune.adapters.mode.adapter import routing_sigmas
 from policyprune.adapters.mode.model import GCDenoiser, MoDeDiT
 from policyprune.prune.scheme import plan_scheme
 from policyprune.prune.scoring import svd_residual
 
-PAPER = FIXTURES / "mode" / "calvin_paper" / "case.json"
 ROUTING_HELPERS = ("router_probs", "expert_routing", "expert_selection_frequency")
-
-
-def tiny(n_layers: int = 4, seed: int = 0, dropout: float = 0.0) -> GCDenoiser:
-    """A width-32 MoDE, 4 experts, top-2 routing, in its EDM wrapper."""
-    torch.manual_seed(seed)
-    inner = MoDeDiT(
-        obs_dim=16,
-        goal_dim=8,
-        device="cpu",
-        goal_conditioned=True,
-        action_dim=3,
-        embed_dim=32,
-        embed_pdrob=dropout,
-        attn_pdrop=dropout,
-        n_layers=n_layers,
-        n_heads=4,
-        goal_seq_len=1,
-        obs_seq_len=1,
-        action_seq_len=5,
-        state_dim=3,
-        mlp_pdrop=dropout,
-        goal_drop=dropout,
-        num_experts=4,
-        top_k=2,
-    )
-    return GCDenoiser(inner, sigma_data=0.5)
 
 
 def inputs(m, batch=3, seed=0):
@@ -55,13 +32,6 @@ def inputs(m, batch=3, seed=0):
 def call(m, inp):
     adapter = MoDEAdapter()
     return adapter.denoise_prepared(m, inp.sample, inp.t, adapter.prepare_condition(m, inp.cond))
-
-
-def randomize_logits(gates, seed=1):
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for logit in gates.logits:
-            logit.copy_(torch.randn(logit.shape, generator=g))
 
 
 def upstream_like(m: GCDenoiser) -> nn.Module:
@@ -118,9 +88,7 @@ def test_discovery_group_paths_and_matrices():
 
 
 def test_discovery_at_paper_config_on_the_meta_device():
-    if not PAPER.exists():
-        pytest.skip(f"shared fixtures not found at {PAPER}")
-    case = json.loads(PAPER.read_text())
+    case = upstream_case("mode", "calvin_paper")
     with torch.device("meta"):
         m = GCDenoiser(MoDeDiT(**case["kwargs"]), **case["wrapper"]["kwargs"])
     adapter = pp.get_adapter(m)
@@ -274,36 +242,13 @@ def test_a_dropped_block_returns_the_stream_unchanged_not_normalised():
 
 
 # ---- gate invariants ------------------------------------------------------------------------
-@pytest.mark.parametrize("training", [False, True])
-def test_keep_all_is_bit_identical_to_the_original(training):
-    m = tiny(dropout=0.2).train(training)  # training: stochastic routing, dropout, goal drop
-    inp = inputs(m)
-    torch.manual_seed(0)
-    ref = call(m, inp)
-    gates = pp.insert_gates(m, pp.PruneConfig(scheme="2:4"))
-    with gates.forced("all"):
-        torch.manual_seed(0)
-        out = call(m, inp)
-    assert torch.equal(ref, out)
-    if training:
-        torch.manual_seed(1)
-        assert not torch.equal(call(m, inp), ref)
-
-
 @pytest.mark.parametrize("scheme", ["1:2", "2:4", "1:4", [(1, 3), (1, 1)]])
-def test_finalize_equals_the_eval_mode_hard_gated_model(scheme):
+def test_routing_helpers_follow_the_finalized_block_list(scheme):
     m = tiny().eval()
-    gates = pp.insert_gates(m, pp.PruneConfig(scheme=scheme))
-    randomize_logits(gates)
-    inp = inputs(m)
-    gated = call(m, inp)
-    expect = pp.prune.gate_result(m).kept
+    randomize_gate_logits(pp.insert_gates(m, pp.PruneConfig(scheme=scheme)))
     pruned, result = pp.finalize(m)
-    assert result.kept == expect and result.adapter == "mode"
-    assert len(pruned.inner_model.blocks) == len(result.kept["blocks"])
-    torch.testing.assert_close(call(pruned.eval(), inp), gated, rtol=0, atol=0)
-    assert len(m.inner_model.blocks) == 4 and not hasattr(m, "prune_gates")
-    # The routing helpers follow the shorter list.
+    assert len(pruned.inner_model.blocks) == len(result.kept["blocks"]) < 4
+    inp = inputs(pruned)
     assert pruned.inner_model.router_probs(inp.t).shape[0] == len(result.kept["blocks"])
 
 
@@ -311,25 +256,6 @@ def test_prepare_condition_is_the_identity():
     m = tiny()
     cond = inputs(m).cond
     assert MoDEAdapter().prepare_condition(m, cond) is cond
-
-
-def test_removal_equals_model_built_with_those_blocks():
-    m = tiny(4).eval()
-    m.inner_model.n_layers = 4  # a variant that records its depth
-    adapter = pp.get_adapter(m)
-    keep = [0, 3]
-    ref = tiny(2, seed=9).eval()
-    state = m.state_dict()
-    for new, old in enumerate(keep):
-        prefix = f"inner_model.blocks.{old}."
-        for k, v in list(state.items()):
-            if k.startswith(prefix):
-                state[f"inner_model.blocks.{new}.{k[len(prefix) :]}"] = v
-    ref.load_state_dict({k: v for k, v in state.items() if k in ref.state_dict()}, strict=True)
-    adapter.remove_blocks(m, adapter.block_groups(m)[0], keep)
-    assert isinstance(m.inner_model.blocks, nn.ModuleList) and m.inner_model.n_layers == 2
-    inp = inputs(m)
-    torch.testing.assert_close(call(m, inp), call(ref, inp), rtol=0, atol=0)
 
 
 # ---- bad input ------------------------------------------------------------------------------
@@ -350,54 +276,3 @@ def test_bad_input_names_the_field():
         adapter.denoise(m, inp.sample, bad, inp.cond)
     with pytest.raises(ValueError, match=r"state\['state_images'\]: expected shape \(3, \*, 16\)"):
         adapter.denoise(m, inp.sample, inp.t, {**inp.cond, "state_images": torch.randn(3, 2, 5)})
-
-
-@pytest.mark.parametrize(
-    "scheme, message",
-    [
-        ("3:4", r"scheme '3:4' for block group 'blocks': M=4 must divide the group's 2 blocks"),
-        ([(1, 1)], r"the M's must add up to the group's 2 blocks, got 1"),
-        ({"decoder": "1:2"}, r"block groups \['decoder'\] are not in this model"),
-    ],
-)
-def test_schemes_that_do_not_tile_the_group_are_refused(scheme, message):
-    m = tiny(2)
-    with pytest.raises(ValueError, match=message):
-        pp.insert_gates(m, pp.PruneConfig(scheme=scheme))
-
-
-def test_presets_is_a_dict():
-    presets = MoDEAdapter().presets()
-    assert isinstance(presets, dict) and all(callable(v) for v in presets.values())
-
-
-# ---- distillation ---------------------------------------------------------------------------
-def test_distillation_loss_decreases_on_a_toy_batch():
-    distill = pytest.importorskip("policyprune.distill", reason="policyprune.distill not available")
-    schedules = pytest.importorskip("policyprune.sampling.schedules", reason="policyprune.sampling.schedules missing")
-    teacher = tiny().eval()
-    student = copy.deepcopy(teacher)
-    pp.apply_prune(student, pp.selection_result(student, "1:2"))
-    student.eval()  # deterministic top-k routing, so a fixed draw gives a fixed loss
-    d = distill.ConsistencyDistiller(
-        teacher,
-        student,
-        schedules.EDMSchedule.exponential(10),
-        config=distill.DistillConfig(seed=0),
-    )
-    assert d.adapter.name == "mode"
-    inp = inputs(teacher, batch=8, seed=1)
-    batch = {"action": inp.sample.clamp(-1, 1), "cond": inp.cond}
-
-    def fixed_draw_loss():
-        d.draws = 0
-        with torch.no_grad():
-            return sum(float(d.loss(batch)) for _ in range(3)) / 3
-
-    before = fixed_draw_loss()
-    opt = torch.optim.Adam(student.parameters(), lr=1e-3)
-    for _ in range(20):
-        opt.zero_grad()
-        d.loss(batch).backward()
-        opt.step()
-    assert fixed_draw_loss() < 0.85 * before

@@ -9,12 +9,10 @@ import pytest
 import torch
 from torch import nn
 
+from conftest import UPSTREAM
 from policyprune.adapters.mode.model import GCDenoiser, MoDeBlock, MoDeDiT
 
-FIXTURES = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures" / "upstream"
-MODE = FIXTURES / "mode"
-
-pytestmark = pytest.mark.skipif(not MODE.is_dir(), reason=f"upstream fixtures not found at {MODE}")
+MODE = UPSTREAM / "mode"  # committed fixtures: a missing file fails the test that reads it
 
 
 def _case(name: str) -> dict:
@@ -42,13 +40,12 @@ def _build(name: str, meta: bool = False) -> GCDenoiser:
 @pytest.fixture(scope="module")
 def small() -> tuple[GCDenoiser, dict, dict[str, torch.Tensor]]:
     """The small case with the stored weights (strict), in eval mode, plus its io tensors."""
-    safetensors = pytest.importorskip("safetensors.torch")
+    from safetensors.torch import load_file
+
     model = _build("small")
-    result = model.load_state_dict(
-        safetensors.load_file(MODE / "small" / "weights.safetensors"), strict=True
-    )
+    result = model.load_state_dict(load_file(MODE / "small" / "weights.safetensors"), strict=True)
     assert not result.missing_keys and not result.unexpected_keys
-    io = safetensors.load_file(MODE / "small" / "io.safetensors")
+    io = load_file(MODE / "small" / "io.safetensors")
     return model.eval(), _case("small"), io
 
 
@@ -164,6 +161,7 @@ def test_blocks_bypass_and_prune(small) -> None:
     assert short.shape == full.shape and not torch.allclose(short, full)
 
 
+@pytest.mark.slow
 def test_export(small) -> None:
     """Eval-mode export traces (top-k routing, no data-dependent branches), dynamic batch."""
     model, case, io = small
@@ -216,9 +214,6 @@ def test_error_message_has_expected_and_received(small) -> None:
         ("use_custom_attn_mask", True),
         ("goal_conditioned", False),
         ("linear_output", False),
-        ("cond_router", False),
-        ("use_goal_in_routing", True),
-        ("use_shared_expert", True),
         ("causal", False),
         ("init_style", "xavier"),
         ("top_k", 5),

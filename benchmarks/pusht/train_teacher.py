@@ -51,7 +51,7 @@ from .policy import (
     save_checkpoint,
 )
 
-DEFAULT_DATA = Path(__file__).resolve().parents[3] / "shared/datasets/pusht/pusht_expert_train.zarr"
+DEFAULT_DATA = Path(__file__).resolve().parent / "data" / "pusht_expert_train.zarr"  # vendored
 
 
 @dataclass(frozen=True)
