@@ -50,6 +50,7 @@ _LAZY = {
     "export": "policyprune.deploy",
     "analyze": "policyprune.bench",
     "prune_and_finetune": "policyprune.prune.finetune",
+    "load_diffusion_policy": "policyprune.adapters.dpt.checkpoint",
 }
 
 
