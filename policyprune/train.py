@@ -9,7 +9,7 @@ for the drivers (:func:`~policyprune.prune.finetune.prune_and_finetune`,
     batch = next(batches)           # endless: re-iterables are re-iterated
     loss = loss_fn(batch); loss.backward()
     check finite (loss, then every gradient)   # NonFiniteError naming the step
-    clip_grad_norm_ (clip_grad_norm)           # the only gradient clipping in the library
+    clip gradients (clip_grad_norm)            # the only gradient clipping in the library
     optimizer.step(); lr_scheduler.step()
     after_step hooks (step)         # EMA update, distiller.update_target()
     callbacks (steps done, loss); progress bar; checkpoint every ``checkpoint_every`` steps
