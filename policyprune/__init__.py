@@ -47,6 +47,7 @@ __version__ = "0.1.0"
 _LAZY = {
     "ConsistencyDistiller": "policyprune.distill",
     "DistillConfig": "policyprune.distill",
+    "DistributionMatchingDistiller": "policyprune.distill",
     "export": "policyprune.deploy",
     "analyze": "policyprune.bench",
     "prune_and_finetune": "policyprune.prune.finetune",

@@ -14,5 +14,7 @@ from __future__ import annotations
 
 from .config import DistillConfig
 from .consistency import ConsistencyDistiller, distill, unwrap
+from .distribution_matching import DistributionMatchingConfig, DistributionMatchingDistiller
 
 __all__ = ["ConsistencyDistiller", "DistillConfig", "distill", "unwrap"]
+__all__ += ["DistributionMatchingConfig", "DistributionMatchingDistiller"]
