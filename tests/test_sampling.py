@@ -7,7 +7,13 @@ import torch
 from torch import nn
 
 from policyprune.adapter import Adapter, DenoiserInputs
-from policyprune.sampling import ConsistencySampler, DDIMSampler, DDPMSampler, EDMSampler
+from policyprune.sampling import (
+    ConsistencySampler,
+    DDIMSampler,
+    DDPMSampler,
+    DPMSolverSampler,
+    EDMSampler,
+)
 from policyprune.sampling.schedules import DiscreteSchedule, EDMSchedule
 
 F64 = torch.float64
@@ -251,3 +257,189 @@ def test_consistency_sampler_torch_export_dpt(dpt4):
         prog = torch.export.export(sampler, (noise, cond, step_noise))
         out = prog.module()(noise, cond, step_noise)
     torch.testing.assert_close(out, eager, rtol=1e-5, atol=1e-5)
+
+
+# ---- teacher sampler options: DDIM eta / clipped eps, DPM-Solver++(2M) ----------------------------
+class BigAffine(Affine):
+    """Affine with outputs large enough that x0 clipping binds at most steps."""
+
+    def forward(self, x, t, cond):
+        return 3.0 * super().forward(x, t, cond)
+
+
+@pytest.mark.parametrize("nfe", [5, 100])
+def test_ddim_eta1_with_clipped_eps_is_ddpm(nfe):
+    # DDIM's eta = 1 has DDPM's posterior variance, and with epsilon re-derived from the clipped
+    # x0 its mean is DDPM's posterior mean: the same sampler, step for step.
+    d = DiscreteSchedule.make(100, clip_sample=1.0)
+    policy = BigAffine()
+    ddim = DDIMSampler(policy, TestAdapter(), d, nfe, eta=1.0, clipped_eps=True)
+    ddpm = DDPMSampler(policy, TestAdapter(), d, nfe)
+    assert ddim.needs_step_noise and ddim.step_noise_shape(2) == ddpm.step_noise_shape(2)
+    stds = [s[3] for s in ddim._steps]
+    torch.testing.assert_close(
+        torch.tensor(stds[:-1]), torch.tensor([s[4] for s in ddpm._steps][:-1])
+    )
+    assert stds[-1] == 0.0
+    noise, z = _x0(2, seed=3), torch.randn(ddpm.step_noise_shape(2), dtype=F64)
+    torch.testing.assert_close(ddim(noise, {}, z), ddpm(noise, {}, z), rtol=0, atol=1e-9)
+    # with the network's own epsilon (the default) and binding clipping they differ
+    plain = DDIMSampler(policy, TestAdapter(), d, nfe, eta=1.0)
+    assert (plain(noise, {}, z) - ddpm(noise, {}, z)).abs().max() > 1e-3
+
+
+def test_ddim_eta_half_noise_scale_and_determinism():
+    d = DiscreteSchedule.make(100, clip_sample=1.0)
+    half = DDIMSampler(Affine(), TestAdapter(), d, 10, eta=0.5)
+    ddpm = DDPMSampler(half.policy, TestAdapter(), d, 10)
+    for h, p in zip(half._steps[:-1], ddpm._steps[:-1]):
+        assert h[3] == pytest.approx(0.5 * p[4], rel=1e-12)
+    noise = _x0(2, seed=1)
+    z1, z2 = (torch.randn(half.step_noise_shape(2), dtype=F64) for _ in range(2))
+    assert torch.equal(half(noise, {}, z1), half(noise, {}, z1.clone()))
+    assert not torch.allclose(half(noise, {}, z1), half(noise, {}, z2))
+    # eta = 0 keeps the deterministic ODE path and its numbers
+    policy = Affine()
+    zero = DDIMSampler(policy, TestAdapter(), d, 10, eta=0.0)
+    assert not zero.needs_step_noise
+    ref = DDIMSampler(policy, TestAdapter(), d, 10)
+    assert torch.equal(zero(noise, {}), ref(noise, {}))
+    with pytest.raises(ValueError, match="eta: expected a finite float >= 0, got -0.5"):
+        DDIMSampler(Affine(), TestAdapter(), d, 10, eta=-0.5)
+
+
+@pytest.mark.parametrize("clipped_eps", [False, True])
+def test_dpmpp_sampler_one_step_is_ddim_and_point_mass_exact(clipped_eps):
+    d = DiscreteSchedule.make(100, clip_sample=1.0)
+    noise = _x0(3, seed=4)
+    policy = BigAffine()
+    one = DPMSolverSampler(policy, TestAdapter(), d, 1, clipped_eps=clipped_eps)
+    ddim = DDIMSampler(policy, TestAdapter(), d, 1, clipped_eps=clipped_eps)
+    torch.testing.assert_close(one(noise, {}), ddim(noise, {}), rtol=0, atol=1e-10)
+    x0 = _x0()
+    for nfe in (2, 10, 100):
+        s = DPMSolverSampler(PointMassTeacher(d), TestAdapter(), d, nfe, clipped_eps=clipped_eps)
+        assert s.network_calls == nfe and not s.needs_step_noise
+        torch.testing.assert_close(s(_x0(seed=2), {"x0": x0}), x0.clamp(-1, 1), rtol=0, atol=1e-8)
+    e = EDMSchedule.exponential(10)
+    s = DPMSolverSampler(PointMassTeacher(e), SigmaAdapter(), e, 10)
+    torch.testing.assert_close(s(_x0(seed=2), {"x0": x0}), x0, rtol=0, atol=1e-10)
+    with pytest.raises(ValueError, match="clipped_eps: expected False"):
+        EDMSampler(Affine(), SigmaAdapter(), e, 4, solver="heun").solver.__class__(clipped_eps=True)
+
+
+def test_dpmpp_sampler_beats_ddim_at_equal_nfe_on_a_gaussian():
+    # exact teacher of 1-D Gaussian data: the ODE's endpoint is known in closed form
+    mu, sd = 0.2, 0.4
+    d = DiscreteSchedule.make(100, "linear")
+
+    class Gauss(nn.Module):
+        def forward(self, x, t, cond):
+            a, b = d._noise_coeffs(t.long() + 1, x)
+            x0 = mu + a * sd**2 / (a * a * sd**2 + b * b) * (x - a * mu)
+            return (x - a * x0) / b
+
+    noise = torch.linspace(-2, 2, 5, dtype=F64)[:, None, None].expand(5, *ACTION).contiguous()
+    a_t, b_t = d.noise_values(100)
+    exact = mu + sd * (noise - a_t * mu) / (a_t**2 * sd**2 + b_t**2) ** 0.5
+    for nfe in (10, 20):
+        e_ddim = (DDIMSampler(Gauss(), TestAdapter(), d, nfe)(noise, {}) - exact).abs().max()
+        e_dpm = (DPMSolverSampler(Gauss(), TestAdapter(), d, nfe)(noise, {}) - exact).abs().max()
+        assert e_dpm < e_ddim / 2, (nfe, e_ddim, e_dpm)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("make", ["ddim_eta", "dpmpp_2m"])
+def test_new_teacher_samplers_export_to_onnx_with_parity(tmp_path, make):
+    import policyprune as pp
+    from conftest import tiny_dpt
+    from policyprune.deploy import export
+
+    m = tiny_dpt(2, seed=6)
+    schedule = DiscreteSchedule.make(100, "squaredcos_cap_v2", clip_sample=1.0)
+    if make == "ddim_eta":
+        sampler = DDIMSampler(m, pp.get_adapter(m), schedule, 3, eta=0.5, clipped_eps=True)
+    else:
+        sampler = DPMSolverSampler(m, pp.get_adapter(m), schedule, 3, clipped_eps=True)
+    result = export(sampler, tmp_path / f"{make}.onnx", parity_draws=2)
+    assert result.parity.passed and result.parity.max_abs_err <= 1e-4
+    names = [t.name for t in result.spec.inputs]
+    assert names == (["cond", "noise", "step_noise"] if make == "ddim_eta" else ["cond", "noise"])
+
+
+# ---- consistency sampling at chosen times -----------------------------------------------------------
+class Recorder(nn.Module):
+    """Records the (time, input) of every call; returns zeros."""
+
+    def __init__(self):
+        super().__init__()
+        self.seen = []
+
+    def forward(self, x, t, cond):
+        self.seen.append((t.clone(), x.clone()))
+        return torch.zeros_like(x)
+
+
+def test_consistency_explicit_positions_and_noise_scale():
+    d = DiscreteSchedule.make(100)
+    rec = Recorder()
+    s = ConsistencySampler(rec, TestAdapter(), d, None, positions=[97, 41, 7], noise_scale=0.5)
+    assert s.nfe == 3 and s.positions == [97, 41, 7]
+    noise = _x0(2, seed=1)
+    s(noise, {}, torch.zeros(s.step_noise_shape(2), dtype=F64))
+    assert [int(t[0]) for t, _ in rec.seen] == [96, 40, 6]  # DDPM timesteps = positions - 1
+    torch.testing.assert_close(rec.seen[0][1], 0.5 * noise, rtol=0, atol=0)
+    # re-noising goes to the chosen position: x = a_41 x0 + b_41 z with x0 = c_skip(97) x
+    c_skip, _ = d.boundary_values(97)
+    a, b = d.noise_values(41)
+    z = torch.randn(2, 2, *ACTION, dtype=F64)
+    rec.seen.clear()
+    s(noise, {}, z)
+    torch.testing.assert_close(rec.seen[1][1], a * c_skip * 0.5 * noise + b * z[0])
+    assert ConsistencySampler(rec, TestAdapter(), d, 3, positions=[9, 5, 1]).nfe == 3
+    for bad in ([50, 50], [10, 20], [0], [101], [], [5.0]):
+        with pytest.raises(
+            ValueError, match="positions: expected a non-empty, strictly decreasing"
+        ):
+            ConsistencySampler(rec, TestAdapter(), d, None, positions=bad)
+    with pytest.raises(ValueError, match=r"nfe: expected None or len\(positions\) = 2, got 3"):
+        ConsistencySampler(rec, TestAdapter(), d, 3, positions=[9, 5])
+    with pytest.raises(ValueError, match="noise_scale: expected a finite float > 0, got 0"):
+        ConsistencySampler(rec, TestAdapter(), d, 2, noise_scale=0)
+
+
+def test_consistency_epsilon_parameterization_reads_eps():
+    d = DiscreteSchedule.make(100, clip_sample=1.0)
+    teacher = PointMassTeacher(d)  # its epsilon output is exact for the point mass
+    s = ConsistencySampler(teacher, TestAdapter(), d, 4, parameterization="epsilon", time_scale=1e6)
+    x0 = 0.5 * _x0().clamp(-1, 1)
+    out = s(_x0(seed=2), {"x0": x0}, torch.randn(s.step_noise_shape(4), dtype=F64))
+    torch.testing.assert_close(out, x0, rtol=0, atol=1e-6)  # c_skip ~ 0 at time_scale 1e6
+    with pytest.raises(TypeError, match="schedule: expected a DiscreteSchedule"):
+        ConsistencySampler(
+            Affine(), SigmaAdapter(), EDMSchedule.exponential(10), 2, parameterization="epsilon"
+        )
+
+
+# ---- the registry ------------------------------------------------------------------------------------
+def test_registry_kinds_classes_and_reexport():
+    from policyprune.adapters.dpt import DPTAdapter, TransformerForDiffusion
+    from policyprune.bench import spec
+    from policyprune.sampling import registry
+
+    assert spec.build_sampler is registry.build_sampler and spec.SAMPLERS == registry.SAMPLERS
+    m = TransformerForDiffusion(
+        2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=1, n_head=2, n_emb=16, causal_attn=True
+    )
+    for kind, cls in registry.SAMPLER_CLASSES.items():
+        if kind == "edm":
+            continue  # a sigma kind: needs an EDM adapter
+        s = registry.build_sampler(m, DPTAdapter(), kind, 4)
+        assert type(s) is cls and registry.sampler_kind(s) == kind and s.nfe == 4
+    s = registry.build_sampler(m, DPTAdapter(), "ddim", 10, eta=0.5, clipped_eps=True)
+    assert s.eta == 0.5 and s.solver.clipped_eps and s.needs_step_noise
+    assert registry.build_sampler(m, DPTAdapter(), "dpmpp_2m", 200).schedule.num_steps == 200
+    with pytest.raises(ValueError, match=r"sampler: expected one of \['ddpm', 'ddim', 'dpmpp_2m'"):
+        registry.build_sampler(m, DPTAdapter(), "unipc")
+    with pytest.raises(ValueError, match="nfe: expected None or an int >= 1, got 0"):
+        registry.build_sampler(m, DPTAdapter(), "ddim", 0)

@@ -236,3 +236,27 @@ def test_edm_bad_inputs():
         EDMSchedule.karras(10, 80.0, 0.002)
     with pytest.raises(ValueError, match="num_steps: expected an int >= 1"):
         EDMSchedule.exponential(0)
+
+
+# ---- clipped epsilon (diffusers' use_clipped_model_output) -----------------------------------
+@pytest.mark.parametrize("ptype", ["epsilon", "sample", "v_prediction"])
+def test_clipped_eps_rederives_eps_and_matches_the_old_path_without_clipping(ptype):
+    s = DiscreteSchedule.make(100, prediction_type=ptype, clip_sample=1.0)
+    g = torch.Generator().manual_seed(0)
+    x, out = torch.randn(64, 3, generator=g, dtype=F64), torch.randn(64, 3, generator=g, dtype=F64)
+    n = torch.randint(1, 101, (64,), generator=g)
+    x0_old, eps_old = s.predict(out, x, n)
+    x0_new, eps_new = s.predict(out, x, n, clipped_eps=True)
+    assert torch.equal(x0_old, x0_new)  # x0 is clipped either way
+    a, b = s._noise_coeffs(n, x)
+    # the re-derived pair is consistent with x_t again
+    torch.testing.assert_close(a * x0_new + b * eps_new, x, rtol=0, atol=1e-9)
+    raw_x0 = {"epsilon": (x - b * out) / a, "sample": out, "v_prediction": a * x - b * out}[ptype]
+    bound = (raw_x0.abs() > 1).any(dim=1)  # rows where clipping changed x0
+    assert bound.any() and (~bound).any()
+    torch.testing.assert_close(eps_new[~bound], eps_old[~bound], rtol=0, atol=1e-9)
+    assert not torch.allclose(eps_new[bound], eps_old[bound])
+    # no clipping configured: the option changes nothing at all
+    plain = DiscreteSchedule.make(100, prediction_type=ptype)
+    for got, want in zip(plain.predict(out, x, n, clipped_eps=True), plain.predict(out, x, n)):
+        assert torch.equal(got, want)

@@ -10,6 +10,7 @@ import torch
 from policyprune.sampling.schedules import DiscreteSchedule, EDMSchedule
 from policyprune.sampling.solvers import (
     DDIMSolver,
+    DPMSolverPP2M,
     EulerSolver,
     HeunSolver,
     default_skip,
@@ -63,6 +64,121 @@ def test_ddim_is_exact_for_a_point_mass(ptype):
 
     got = DDIMSolver().step(oracle, s, x, n_from, n_to)
     torch.testing.assert_close(got, s.add_noise(xstar.expand(6, 2), eps, n_to), rtol=0, atol=1e-9)
+
+
+def test_ddim_clipped_eps_same_as_old_path_unless_clipping_binds():
+    s = DiscreteSchedule.make(100, clip_sample=1.0)
+    x, small = _randn(8, 3, seed=5), 0.01 * _randn(8, 3, seed=6)
+    n_from, n_to = torch.full((8,), 5), torch.full((8,), 2)  # low noise: |x0| stays < 1 here
+    old = DDIMSolver().step(lambda xx, n: small, s, 0.5 * x.clamp(-1, 1), n_from, n_to)
+    new = DDIMSolver(clipped_eps=True).step(
+        lambda xx, n: small, s, 0.5 * x.clamp(-1, 1), n_from, n_to
+    )
+    torch.testing.assert_close(new, old, rtol=0, atol=1e-12)
+    # at the top of the cosine schedule clipping binds: the two steps differ, and the clipped
+    # variant lands on a x0 + b eps of a pair consistent with x_t
+    top = torch.full((8,), 100)
+    old = DDIMSolver().step(lambda xx, n: small, s, 3 * x, top, n_to)
+    new = DDIMSolver(clipped_eps=True).step(lambda xx, n: small, s, 3 * x, top, n_to)
+    x0, eps = s.predict(small, 3 * x, top, clipped_eps=True)
+    a, b = s._noise_coeffs(n_to, x)
+    torch.testing.assert_close(new, a * x0 + b * eps, rtol=0, atol=1e-12)
+    assert (new - old).abs().max() > 0.1
+
+
+# ---- DPM-Solver++(2M) ----------------------------------------------------------------------------
+@pytest.mark.parametrize("clipped_eps", [False, True])
+def test_dpmpp_first_step_is_ddim(clipped_eps):
+    s = DiscreteSchedule.make(100, clip_sample=1.0)
+    x, out = 2 * _randn(6, 3, seed=1), _randn(6, 3, seed=2)
+    n_from = torch.tensor([100, 100, 60, 30, 10, 1])
+    n_to = torch.tensor([90, 0, 50, 0, 5, 0])
+    want = DDIMSolver(clipped_eps).step(lambda xx, n: out, s, x, n_from, n_to)
+    got = DPMSolverPP2M(clipped_eps).step(lambda xx, n: out, s, x, n_from, n_to)
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-10)
+    for i in range(6):  # python-int positions (samplers) give the same numbers
+        row = out[i : i + 1]
+        one = DPMSolverPP2M(clipped_eps).step(
+            lambda xx, n, row=row: row, s, x[i : i + 1], int(n_from[i]), int(n_to[i])
+        )
+        torch.testing.assert_close(one, want[i : i + 1], rtol=0, atol=1e-10)
+
+
+def test_dpmpp_second_order_formula_and_per_sample_paths():
+    # three steps by hand from the published update, against int and tensor positions
+    s = DiscreteSchedule.make(100)
+    x = _randn(3, 2, seed=7)
+
+    def teacher(xx, n):
+        return torch.sin(xx) * 0.7  # any smooth epsilon field
+
+    path = [100, 60, 30, 0]
+    y, prev = x, None
+    for n_from, n_to in zip(path[:-1], path[1:]):
+        a_s, b_s = s.noise_values(n_from)
+        a_t, b_t = s.noise_values(n_to)
+        x0 = (y - b_s * teacher(y, n_from)) / a_s
+        lam_s = math.log(a_s / b_s)
+        d = x0
+        if prev is not None and b_t > 0:
+            r = (lam_s - prev[1]) / (math.log(a_t / b_t) - lam_s)
+            d = (1 + 1 / (2 * r)) * x0 - 1 / (2 * r) * prev[0]
+        exp_neg_h = math.exp(-(math.log(a_t / b_t) - lam_s)) if b_t else 0.0
+        y = b_t / b_s * y - a_t * (exp_neg_h - 1) * d
+        prev = (x0, lam_s)
+    got = DPMSolverPP2M().solve(teacher, s, x, path)
+    torch.testing.assert_close(got, y, rtol=0, atol=1e-10)
+    tpath = [torch.full((3,), n) for n in path]
+    torch.testing.assert_close(DPMSolverPP2M().solve(teacher, s, x, tpath), y, rtol=0, atol=1e-10)
+    # a batch whose last position differs per sample (distillation: some intervals end at 0)
+    mixed = [torch.tensor([100, 50, 40]), torch.tensor([80, 30, 30]), torch.tensor([60, 10, 0])]
+    got = DPMSolverPP2M().solve(teacher, s, x, mixed)
+    for i in range(3):
+        one = DPMSolverPP2M().solve(teacher, s, x[i : i + 1], [int(p[i]) for p in mixed])
+        torch.testing.assert_close(got[i : i + 1], one, rtol=0, atol=1e-10)
+
+
+def _gaussian_teacher(s, mu, sd):
+    """The exact epsilon of data N(mu, sd^2): E[x0 | x_t] is affine in x_t."""
+
+    def teacher(x, n):
+        a, b = s._noise_coeffs(n, x)
+        x0 = mu + a * sd**2 / (a * a * sd**2 + b * b) * (x - a * mu)
+        return (x - a * x0) / b
+
+    return teacher
+
+
+def test_dpmpp_converges_to_the_exact_ode_faster_than_ddim():
+    # Gaussian data: the probability-flow ODE maps x_T to mu + sd (x_T - a_T mu) / std(x_T)
+    mu, sd = 0.3, 0.5
+    s = DiscreteSchedule.make(1000, "linear")
+    teacher = _gaussian_teacher(s, mu, sd)
+    x = torch.linspace(-3, 3, 7, dtype=F64)[:, None]
+    a_t, b_t = s.noise_values(1000)
+    exact = mu + sd * (x - a_t * mu) / math.sqrt(a_t**2 * sd**2 + b_t**2)
+    err = {"ddim": [], "dpm": []}
+    for nfe in (10, 20, 40):
+        path = [*s.sampling_positions(nfe), 0]
+        for name, solver in (("ddim", DDIMSolver()), ("dpm", DPMSolverPP2M())):
+            err[name].append((solver.solve(teacher, s, x, path) - exact).abs().max().item())
+    assert err["dpm"][0] < err["ddim"][0], err
+    for e_ddim, e_dpm in zip(err["ddim"][1:], err["dpm"][1:]):
+        assert e_dpm < e_ddim / 3, err
+    # DDIM is first order (error halves with twice the steps); DPM-Solver++ shrinks faster
+    assert all(1.6 < err["ddim"][i] / err["ddim"][i + 1] < 2.5 for i in range(2)), err
+    assert all(err["dpm"][i] / err["dpm"][i + 1] > 3.5 for i in range(2)), err
+    # and its 40 steps beat DDIM's 1000
+    ddim1000 = DDIMSolver().solve(teacher, s, x, [*s.sampling_positions(1000), 0])
+    assert err["dpm"][2] < (ddim1000 - exact).abs().max().item(), err
+
+
+def test_dpmpp_on_edm_point_mass_is_exact():
+    e = EDMSchedule.exponential(10, 0.001, 80.0)
+    xstar = _randn(1, 2, seed=3)
+    x = 80.0 * _randn(4, 2, seed=4)
+    got = DPMSolverPP2M().solve(lambda xx, n: xstar.expand_as(xx), e, x, list(range(10, -1, -1)))
+    torch.testing.assert_close(got, xstar.expand_as(x), rtol=0, atol=1e-12)
 
 
 # ---- Euler / Heun on linear ODEs -------------------------------------------------------------
@@ -148,15 +264,27 @@ def test_get_solver_defaults_and_errors():
         with pytest.raises(
             ValueError,
             match=rf"solver='{name}': a stochastic sampler, not an "
-            r"ODE solver.*Expected one of \['ddim'\]",
+            r"ODE solver.*Expected one of \['ddim', 'dpmpp_2m'\]",
         ):
             get_solver(name, d)
     with pytest.raises(
         ValueError,
-        match=r"solver: expected one of \['euler', 'heun'\] for a "
-        r"sigma schedule, got 'ddim'",
+        match=r"solver: expected one of \['dpmpp_2m', 'euler', 'heun'\] for a "
+        r"sigma schedule, got 'rk4'",
+    ):
+        get_solver("rk4", e)
+    # a known solver that cannot step this kind of schedule: a TypeError naming both
+    with pytest.raises(
+        TypeError,
+        match=r"schedule: solver 'ddim' steps a discrete schedule, expected a "
+        r"DiscreteSchedule, got EDMSchedule \(kind 'sigma'\)",
     ):
         get_solver("ddim", e)
+    with pytest.raises(TypeError, match="solver 'heun' steps a sigma schedule"):
+        get_solver("heun", d)
+    with pytest.raises(ValueError, match="clipped_eps: expected False for solver 'heun'"):
+        get_solver("heun", e, clipped_eps=True)
+    assert get_solver("ddim", d, clipped_eps=True).clipped_eps
     with pytest.raises(TypeError, match="expected a EDMSchedule"):
         HeunSolver().step(lambda x, n: x, d, torch.zeros(1), 2, 1)
 

@@ -34,72 +34,15 @@ from ..deploy.wrap import DenoiserGraph, GraphModule, PrepareGraph, SamplerGraph
 from ..errors import InvalidValue
 from ..inputs import EXAMPLE_INPUTS_HINT, with_example_inputs
 
-#: Sampler kinds (CLI names) and their classes in :mod:`policyprune.sampling`.
-SAMPLER_CLASSES: dict[str, str] = {
-    "ddpm": "DDPMSampler",
-    "ddim": "DDIMSampler",
-    "edm": "EDMSampler",
-    "consistency": "ConsistencySampler",
-}
-SAMPLERS: tuple[str, ...] = tuple(SAMPLER_CLASSES)
-#: The teacher sampler and NFE used when none is named, by the adapter's time kind:
-#: DDPM-style discrete teachers run 100 steps (DP-T), EDM teachers 10 (MDT-V, MoDE).
-TEACHERS: dict[str, tuple[str, int]] = {"discrete": ("ddpm", 100), "sigma": ("edm", 10)}
-
-
-def default_schedule(adapter: Adapter, num_steps: int | None = None) -> Any:
-    """The schedule a sampler gets when none is given: 100-step cosine DDPM (DP-T's) for
-    discrete adapters, a 10-point exponential EDM grid for sigma adapters.
-
-    >>> from policyprune.adapters.dpt import DPTAdapter
-    >>> default_schedule(DPTAdapter()).num_steps
-    100
-    """
-    from ..sampling.schedules import DiscreteSchedule, EDMSchedule
-
-    if adapter.time_kind == "sigma":
-        return EDMSchedule.exponential(num_steps or TEACHERS["sigma"][1])
-    return DiscreteSchedule.make(num_steps or TEACHERS["discrete"][1], clip_sample=1.0)
-
-
-def build_sampler(
-    policy: nn.Module,
-    adapter: Adapter,
-    kind: str | None = None,
-    nfe: int | None = None,
-    schedule: Any = None,
-) -> nn.Module:
-    """A sampler of ``kind`` (``ddpm``, ``ddim``, ``edm``, ``consistency``) with ``nfe`` steps.
-
-    Defaults come from :data:`TEACHERS` by the adapter's time kind. For ``consistency`` the
-    distillation skip is the schedule's default when ``nfe`` fits its grid, else 1.
-
-    >>> from policyprune.adapters.dpt import TransformerForDiffusion, DPTAdapter
-    >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=1,
-    ...     n_head=2, n_emb=16, causal_attn=True)
-    >>> build_sampler(m, DPTAdapter(), "consistency", 4).nfe
-    4
-    """
-    from .. import sampling
-    from ..sampling.solvers import default_skip
-
-    teacher_kind, teacher_nfe = TEACHERS[adapter.time_kind]
-    kind = (kind or teacher_kind).lower()
-    if kind not in SAMPLERS:
-        raise ValueError(f"sampler: expected one of {list(SAMPLERS)}, got {kind!r}")
-    if nfe is not None and (isinstance(nfe, bool) or not isinstance(nfe, int) or nfe < 1):
-        raise ValueError(f"nfe: expected an integer >= 1, got {nfe!r}")
-    nfe = nfe or (teacher_nfe if kind != "consistency" else 4)
-    if schedule is None:
-        # A teacher at NFE above the default grid gets a grid with that many steps.
-        grow = kind in ("ddpm", "ddim", "edm") and nfe > teacher_nfe
-        schedule = default_schedule(adapter, nfe if grow else None)
-    if kind == "consistency":
-        skip = default_skip(schedule)
-        if nfe > schedule.num_steps // skip:
-            skip = 1
-        return sampling.ConsistencySampler(policy, adapter, schedule, nfe, skip=skip)
-    return getattr(sampling, SAMPLER_CLASSES[kind])(policy, adapter, schedule, nfe)
+# The sampler registry moved to policyprune.sampling.registry; these names stay importable here.
+from ..sampling.registry import (
+    SAMPLER_CLASSES,
+    SAMPLERS,
+    TEACHERS,
+    build_sampler,
+    default_schedule,
+    sampler_kind,
+)
 
 
 @dataclass
@@ -272,8 +215,7 @@ class PolicySpec:
         with torch.no_grad():
             prepared = self.adapter.prepare_condition(self.policy, cond)
         graph = DenoiserGraph(self.policy, self.adapter, prepared, ex.sample, ex.t)
-        hook = getattr(self.adapter, "active_parameters", None)
-        active = hook(self.policy) if callable(hook) else None
+        active = self.adapter.active_parameters(self.policy)
         return Component("denoiser", graph, self.nfe, "denoiser", self.policy, active)
 
     def components(self) -> list[Component]:
@@ -323,8 +265,7 @@ class PolicySpec:
 
 def _sampler_kind(sampler: nn.Module) -> str:
     # The CLI name of a sampler's class; "" (the teacher default) for other samplers.
-    names = {cls: kind for kind, cls in SAMPLER_CLASSES.items()}
-    return names.get(type(sampler).__name__, "")
+    return sampler_kind(sampler)
 
 
 __all__ = [

@@ -13,12 +13,18 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from ..errors import InvalidValue, is_int, is_real
+from ..errors import InvalidType, InvalidValue, check_choice, check_int, check_real, is_int, is_real
 from ..sampling.schedules import Schedule
-from ..sampling.solvers import STOCHASTIC, default_skip, get_solver
+from ..sampling.solvers import SOLVERS, STOCHASTIC, default_skip, get_solver
 
 LOSSES = ("l2", "huber")
 EMA_SCHEDULES = ("linear", "cosine")
+#: How the student's raw output ``F`` is read: as x0 (``sample``) or as epsilon.
+PARAMETERIZATIONS = ("sample", "epsilon")
+#: How the grid interval ``n -> n + k`` of each example is drawn.
+INTERVAL_SAMPLINGS = ("uniform", "lognormal")
+#: Per-interval loss weights: none, or ``1 / (sigma_{n+k} - sigma_n)`` (iCT).
+LOSS_WEIGHTINGS = ("uniform", "inverse_dt")
 
 
 def _bad(field: str, expected: str, value: Any) -> InvalidValue:
@@ -53,6 +59,27 @@ class DistillConfig:
         warmup_steps: x0 warm-up steps before distillation (module docstring); 0: none.
         guidance_scale: classifier-free guidance weight ``w`` of the teacher, or ``None``.
         seed: seed of the grid-index / noise draws.
+        clipped_eps: the teacher solver re-derives epsilon from the clipped x0 (diffusers'
+            ``use_clipped_model_output=True``); ``False``: the network's epsilon, as diffusers'
+            DDIM default. DDIM / DPM-Solver++ on DDPM teachers only.
+        teacher_substeps: the teacher's step ``n + k -> n`` is taken as this many equal solver
+            steps (must divide ``skip``): the target follows the finer ODE of grid
+            ``k / substeps`` while the student still bootstraps over ``k`` (costs that many
+            teacher calls). With ``solver="dpmpp_2m"`` the substeps are 2nd order (multistep);
+            one DPM-Solver++ step alone is first order, i.e. DDIM.
+        parameterization: ``"sample"`` (``F`` read as x0, the paper's) or ``"epsilon"`` (``F``
+            read as epsilon and turned into x0 with the teacher's conversion and clipping, so a
+            student copied from an epsilon teacher starts as its denoiser); DDPM teachers only.
+        eps_alpha_min: with ``parameterization="epsilon"``: the denominator ``sqrt(abar)`` of
+            ``x0 = (x - sqrt(1 - abar) eps) / sqrt(abar)`` clamped from below to this value;
+            ``None``: no clamp (exactly the teacher's conversion).
+        interval_sampling: ``"uniform"`` over the grid intervals, or ``"lognormal"``: interval
+            ``[sigma_n, sigma_{n+k}]`` with the probability a lognormal
+            ``log sigma ~ N(lognormal_mean, lognormal_std^2)`` gives it (iCT), on the
+            EDM-equivalent noise level ``sigma = sqrt(1 - abar) / sqrt(abar)`` (EDM: sigma).
+        lognormal_mean, lognormal_std: its parameters (iCT: -1.1, 2.0).
+        loss_weighting: ``"uniform"`` or ``"inverse_dt"``: each example's distance weighted by
+            ``1 / (sigma_{n+k} - sigma_n)``, normalised to mean 1 under the interval draw.
 
     >>> round(DistillConfig(skip=10).ema_decay(0.5), 6)
     0.9745
@@ -75,6 +102,14 @@ class DistillConfig:
     warmup_steps: int = 0
     guidance_scale: float | None = None
     seed: int = 0
+    clipped_eps: bool = False
+    teacher_substeps: int = 1
+    parameterization: str = "sample"
+    eps_alpha_min: float | None = None
+    interval_sampling: str = "uniform"
+    lognormal_mean: float = -1.1
+    lognormal_std: float = 2.0
+    loss_weighting: str = "uniform"
 
     def __post_init__(self) -> None:
         if self.skip is not None and not (_is_int(self.skip) and self.skip >= 1):
@@ -85,10 +120,10 @@ class DistillConfig:
             if self.solver.lower() in STOCHASTIC:
                 raise ValueError(
                     f"`solver={self.solver!r}`: a stochastic sampler, not an ODE solver; "
-                    "expected one of ['ddim', 'euler', 'heun'], got " + repr(self.solver)
+                    f"expected one of {list(SOLVERS)}, got {self.solver!r}"
                 )
-            if self.solver not in ("ddim", "euler", "heun"):
-                raise _bad("solver", "one of ['ddim', 'euler', 'heun']", self.solver)
+            if self.solver not in SOLVERS:
+                raise _bad("solver", f"one of {list(SOLVERS)}", self.solver)
         if self.loss not in LOSSES:
             raise _bad("loss", f"one of {list(LOSSES)}", self.loss)
         for name in ("huber_c", "sigma_data", "time_scale"):
@@ -121,6 +156,15 @@ class DistillConfig:
             raise _bad("guidance_scale", "None or a finite float", self.guidance_scale)
         if not (_is_int(self.seed) and self.seed >= 0):
             raise _bad("seed", "an int >= 0", self.seed)
+        if not isinstance(self.clipped_eps, bool):
+            raise InvalidType("clipped_eps", "a bool", repr(self.clipped_eps))
+        check_int("teacher_substeps", self.teacher_substeps, low=1)
+        check_choice("parameterization", self.parameterization, PARAMETERIZATIONS)
+        check_real("eps_alpha_min", self.eps_alpha_min, low=0, low_open=True, optional=True)
+        check_choice("interval_sampling", self.interval_sampling, INTERVAL_SAMPLINGS)
+        check_real("lognormal_mean", self.lognormal_mean)
+        check_real("lognormal_std", self.lognormal_std, low=0, low_open=True)
+        check_choice("loss_weighting", self.loss_weighting, LOSS_WEIGHTINGS)
 
     def ema_decay(self, progress: float) -> float:
         """EMA decay ``mu`` at training progress ``p`` in [0, 1] (clipped).
@@ -138,7 +182,7 @@ class DistillConfig:
     def resolve(self, schedule: Schedule) -> DistillConfig:
         """A copy with every ``None`` default filled in for ``schedule``; checks ``skip``.
 
-        >>> from policyprune.schedules import DiscreteSchedule
+        >>> from policyprune.sampling.schedules import DiscreteSchedule
         >>> DistillConfig(skip=7).resolve(DiscreteSchedule.make(100))
         Traceback (most recent call last):
         ...
@@ -146,7 +190,20 @@ class DistillConfig:
         """
         skip = default_skip(schedule) if self.skip is None else self.skip
         schedule.check_skip(skip)
-        solver = get_solver(self.solver, schedule).name
+        solver = get_solver(self.solver, schedule, clipped_eps=self.clipped_eps).name
+        if skip % self.teacher_substeps:
+            raise InvalidValue(
+                "teacher_substeps",
+                f"a divisor of skip={skip}",
+                self.teacher_substeps,
+            )
+        if self.parameterization == "epsilon" and schedule.kind != "discrete":
+            raise InvalidType(
+                "schedule",
+                "a DiscreteSchedule for parameterization='epsilon' (an EDM teacher already "
+                "outputs x0: use 'sample')",
+                type(schedule).__name__,
+            )
         return dataclasses.replace(
             self,
             skip=skip,
@@ -177,4 +234,11 @@ class DistillConfig:
         return cls(**data)
 
 
-__all__ = ["DistillConfig", "EMA_SCHEDULES", "LOSSES"]
+__all__ = [
+    "EMA_SCHEDULES",
+    "INTERVAL_SAMPLINGS",
+    "LOSSES",
+    "LOSS_WEIGHTINGS",
+    "PARAMETERIZATIONS",
+    "DistillConfig",
+]

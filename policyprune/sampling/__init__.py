@@ -1,8 +1,9 @@
 """Sampling from a diffusion policy: noise schedules, ODE solvers and the exportable samplers.
 
 Modules: :mod:`.schedules` (DDPM :class:`DiscreteSchedule`, :class:`EDMSchedule`),
-:mod:`.solvers` (one deterministic step between two schedule positions: DDIM, Euler, Heun),
-:mod:`.samplers` (``nn.Module`` samplers that export as one graph).
+:mod:`.solvers` (deterministic steps between schedule positions: DDIM, DPM-Solver++(2M),
+Euler, Heun), :mod:`.samplers` (``nn.Module`` samplers that export as one graph),
+:mod:`.registry` (sampler kind -> class, :func:`build_sampler`, the teacher defaults).
 
 Example:
     >>> from policyprune.sampling import DiscreteSchedule
@@ -12,10 +13,12 @@ Example:
 
 from __future__ import annotations
 
+from .registry import SAMPLER_CLASSES, SAMPLERS, TEACHERS, build_sampler, sampler_kind
 from .samplers import (
     ConsistencySampler,
     DDIMSampler,
     DDPMSampler,
+    DPMSolverSampler,
     EDMSampler,
     Sampler,
     check_kinds,
@@ -23,13 +26,19 @@ from .samplers import (
 from .schedules import DiscreteSchedule, EDMSchedule, Schedule
 
 __all__ = [
+    "SAMPLERS",
+    "SAMPLER_CLASSES",
+    "TEACHERS",
     "ConsistencySampler",
     "DDIMSampler",
     "DDPMSampler",
+    "DPMSolverSampler",
     "DiscreteSchedule",
     "EDMSchedule",
     "EDMSampler",
     "Sampler",
     "Schedule",
+    "build_sampler",
     "check_kinds",
+    "sampler_kind",
 ]

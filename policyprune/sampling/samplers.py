@@ -15,8 +15,10 @@ unrolled over a fixed list, so ``torch.export`` / ONNX (dynamo) trace one straig
 policy in eval mode before sampling or exporting.
 
 Classes: :class:`ConsistencySampler` (multistep consistency sampling of a distilled student),
-:class:`DDIMSampler`, :class:`DDPMSampler` (discrete teachers), :class:`EDMSampler` (EDM teachers,
-Euler or Heun).
+:class:`DDIMSampler` (eta 0: deterministic; eta > 0: stochastic), :class:`DDPMSampler` (discrete
+teachers), :class:`DPMSolverSampler` (DPM-Solver++(2M), either kind), :class:`EDMSampler` (EDM
+teachers, Euler or Heun). ``clipped_eps=True`` (DDIM, DPM-Solver++) re-derives epsilon from the
+clipped x0 (diffusers' ``use_clipped_model_output=True``).
 
 Example:
     >>> from policyprune.adapters.dpt import TransformerForDiffusion
@@ -31,14 +33,24 @@ Example:
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from typing import Any
 
 import torch
 from torch import Tensor, nn
 
 from ..adapter import Adapter, Conditioning, check_denoiser_output
+from ..errors import InvalidType, InvalidValue, check_real, is_int
 from .schedules import DiscreteSchedule, EDMSchedule, Schedule
-from .solvers import DDIMSolver, EulerSolver, HeunSolver, ODESolver, default_skip
+from .solvers import (
+    DDIMSolver,
+    DPMSolverPP2M,
+    EulerSolver,
+    HeunSolver,
+    ODESolver,
+    default_skip,
+)
 
 
 def check_kinds(adapter: Adapter, schedule: Schedule) -> None:
@@ -164,9 +176,16 @@ class ConsistencySampler(Sampler):
         policy: the distilled network (the EMA target or the student).
         adapter: its adapter.
         schedule: the distillation schedule.
-        nfe: network evaluations, in ``[1, num_steps / skip]``.
+        nfe: network evaluations, in ``[1, num_steps / skip]`` (``None`` with ``positions``).
         skip: the distillation skip interval (default as :func:`policyprune.sampling.solvers.default_skip`).
         sigma_data, time_scale: the boundary scalings' parameters (as in ``DistillConfig``).
+        positions: explicit schedule positions, strictly decreasing in ``[1, num_steps]``: the
+            first is where sampling starts, the others are the re-noise times (any position,
+            not only the training grid's); ``None``: ``nfe`` evenly spread grid points.
+        noise_scale: factor on the initial noise (1: the schedule's own scale; < 1 starts from
+            a narrower noise, as some consistency samplers do).
+        parameterization: ``"sample"`` (``F`` read as x0) or ``"epsilon"`` (``F`` read as
+            epsilon, x0 derived with the schedule's clipping), as ``DistillConfig``.
 
     >>> # sampler = distiller.sampler(nfe=4); actions = sampler.sample(cond)
     """
@@ -178,17 +197,50 @@ class ConsistencySampler(Sampler):
         policy: nn.Module,
         adapter: Adapter,
         schedule: Schedule,
-        nfe: int,
+        nfe: int | None,
         *,
         skip: int | None = None,
         sigma_data: float | None = None,
         time_scale: float | None = None,
+        positions: Sequence[int] | None = None,
+        noise_scale: float = 1.0,
+        parameterization: str = "sample",
+        eps_alpha_min: float | None = None,
     ) -> None:
+        if positions is not None:
+            positions = _check_positions(positions, schedule)
+            if nfe is not None and nfe != len(positions):
+                raise InvalidValue("nfe", f"None or len(positions) = {len(positions)}", repr(nfe))
+            nfe = len(positions)
+        elif nfe is None:
+            raise InvalidValue("nfe", "an int >= 1 (or positions=)", "None")
+        scale = check_real("noise_scale", noise_scale, low=0, low_open=True)
+        if parameterization not in ("sample", "epsilon"):
+            raise InvalidValue(
+                "parameterization", "one of ['sample', 'epsilon']", repr(parameterization)
+            )
+        if parameterization == "epsilon" and not isinstance(schedule, DiscreteSchedule):
+            raise InvalidType(
+                "schedule",
+                "a DiscreteSchedule (parameterization='epsilon')",
+                type(schedule).__name__,
+            )
         super().__init__(policy, adapter, schedule, nfe)
         self.skip = default_skip(schedule) if skip is None else skip
         sd = schedule.default_sigma_data if sigma_data is None else sigma_data
-        self.positions = schedule.sampling_positions(nfe, self.skip)
-        self._init_scale = schedule.init_noise_scale(self.positions[0])
+        if positions is None:
+            positions = schedule.sampling_positions(nfe, self.skip)
+        self.positions: list[int] = list(positions)
+        self.noise_scale = float(scale)  # type: ignore[arg-type]
+        self.parameterization = parameterization
+        self._init_scale = schedule.init_noise_scale(self.positions[0]) * self.noise_scale
+        # epsilon parameterization: x0 = clip(x / a_eps + b_eps * F) per step (python floats)
+        self._eps_coeffs: list[tuple[float, float]] = []
+        if parameterization == "epsilon":
+            for n in self.positions:
+                a, b = schedule.noise_values(n)
+                a = a if eps_alpha_min is None else max(a, eps_alpha_min)
+                self._eps_coeffs.append((1.0 / a, -b / a))
         # (t, c_skip, c_out, a_next, b_next) per step, python floats.
         self._steps: list[tuple[Any, float, float, float, float]] = []
         for i, n in enumerate(self.positions):
@@ -205,11 +257,32 @@ class ConsistencySampler(Sampler):
         x = noise * self._init_scale  # (B, *A)
         last = len(self._steps) - 1
         for i, (t, c_skip, c_out, a, b) in enumerate(self._steps):
-            x0 = c_skip * x + c_out * self._denoise(x, t, prepared)  # (B, *A)
+            raw = self._denoise(x, t, prepared)  # (B, *A)
+            if self._eps_coeffs:
+                ca, cb = self._eps_coeffs[i]
+                raw = self.schedule.clip(ca * x + cb * raw)  # type: ignore[attr-defined]
+            x0 = c_skip * x + c_out * raw  # (B, *A)
             if i == last:
                 return x0  # the clean estimate, not a re-noised sample
             x = a * x0 + b * self._step_noise(step_noise, i, x0)  # (B, *A) at the next time
         raise AssertionError("unreachable")
+
+
+def _check_positions(positions: Sequence[int], schedule: Schedule) -> list[int]:
+    """``positions`` as a list of ints, strictly decreasing, in ``[1, num_steps]``."""
+    if isinstance(positions, (str, bytes)) or not isinstance(positions, Sequence):
+        raise InvalidType("positions", "a sequence of ints", type(positions).__name__)
+    out = list(positions)
+    m = schedule.num_steps
+    ok = bool(out) and all(is_int(n) and 1 <= n <= m for n in out)
+    if not ok or any(b >= a for a, b in zip(out, out[1:])):
+        raise InvalidValue(
+            "positions",
+            f"a non-empty, strictly decreasing list of ints in [1, {m}] "
+            f"({schedule.steps_name}={m})",
+            repr(out),
+        )
+    return [int(n) for n in out]
 
 
 class _ODESampler(Sampler):
@@ -220,7 +293,7 @@ class _ODESampler(Sampler):
     def __init__(self, policy: nn.Module, adapter: Adapter, schedule: Schedule, nfe: int) -> None:
         super().__init__(policy, adapter, schedule, nfe)
         self.positions = schedule.sampling_positions(nfe, 1)
-        self._pairs = list(zip(self.positions, self.positions[1:] + [0]))
+        self._path = [*self.positions, 0]
         self._init_scale = schedule.init_noise_scale(self.positions[0])
 
     def forward(
@@ -234,25 +307,106 @@ class _ODESampler(Sampler):
             return self._denoise(x, schedule.t_value(n), prepared)  # (B, *A)
 
         x = noise * self._init_scale  # (B, *A)
-        for n, n_next in self._pairs:
-            x = self.solver.step(denoise, schedule, x, n, n_next)  # (B, *A)
-        return x
+        return self.solver.solve(denoise, schedule, x, self._path)  # (B, *A)
+
+    def extra_repr(self) -> str:
+        return super().extra_repr() + f", solver={self.solver!r}"
 
 
 class DDIMSampler(_ODESampler):
-    """Deterministic DDIM (eta = 0) over ``nfe`` evenly spread timesteps, the last into x0.
+    """DDIM over ``nfe`` evenly spread timesteps, the last into x0.
+
+    ``eta = 0`` (default) is the deterministic ODE sampler. ``eta > 0`` adds fresh noise of std
+    ``eta * sqrt((1 - abar_prev) / (1 - abar_t)) * sqrt(1 - abar_t / abar_prev)`` at each step
+    but the last and shrinks the epsilon term to keep the marginal variance (Song et al.,
+    DDIM eq. 12); ``eta = 1`` has DDPM's posterior variance (with ``clipped_eps=True`` it *is*
+    :class:`DDPMSampler` on the same grid). Stochastic DDIM takes ``step_noise`` like DDPM.
+
+    ``clipped_eps=True`` re-derives epsilon from the clipped x0 (see the module docstring).
 
     With ``nfe = num_train_timesteps`` it visits every timestep; the ``trailing`` spacing
     (timesteps 99, 74, 49, 24 for ``nfe = 4`` of 100) starts at the noisiest one.
 
-    >>> # DDIMSampler(policy, adapter, DiscreteSchedule.make(100), nfe=10)
+    >>> # DDIMSampler(policy, adapter, DiscreteSchedule.make(100), nfe=10, eta=0.5)
     """
 
-    def __init__(self, policy: nn.Module, adapter: Adapter, schedule: Schedule, nfe: int) -> None:
+    def __init__(
+        self,
+        policy: nn.Module,
+        adapter: Adapter,
+        schedule: Schedule,
+        nfe: int,
+        *,
+        eta: float = 0.0,
+        clipped_eps: bool = False,
+    ) -> None:
         if not isinstance(schedule, DiscreteSchedule):
             raise TypeError(f"schedule: expected a DiscreteSchedule, got {type(schedule).__name__}")
+        eta = float(check_real("eta", eta, low=0))  # type: ignore[arg-type]
         super().__init__(policy, adapter, schedule, nfe)
-        self.solver = DDIMSolver()
+        self.eta = eta
+        self.solver = DDIMSolver(clipped_eps=clipped_eps)
+        self.clipped_eps = clipped_eps
+        self.needs_step_noise = self.eta > 0
+        # eta > 0: (t, a_prev, c_eps, std) per step, python floats
+        self._steps: list[tuple[int, float, float, float]] = []
+        for n, nxt in zip(self._path[:-1], self._path[1:]):
+            ab_t, ab_prev = schedule.alpha_bar(n), schedule.alpha_bar(nxt)
+            var = (1.0 - ab_prev) / (1.0 - ab_t) * (1.0 - ab_t / ab_prev)
+            std = self.eta * math.sqrt(max(var, 0.0))
+            c_eps = math.sqrt(max(1.0 - ab_prev - std * std, 0.0))
+            self._steps.append((schedule.t_value(n), math.sqrt(ab_prev), c_eps, std))
+
+    def forward(
+        self, noise: Tensor, cond: Conditioning, step_noise: Tensor | None = None
+    ) -> Tensor:
+        if not self.needs_step_noise:
+            return super().forward(noise, cond, step_noise)  # the ODE path, unchanged
+        self._check_noise(noise, step_noise)
+        prepared = self.adapter.prepare_condition(self.policy, cond)
+        schedule = self.schedule
+        assert isinstance(schedule, DiscreteSchedule)
+        x = noise * self._init_scale  # (B, *A)
+        last = len(self._steps) - 1
+        for i, (t, a_prev, c_eps, std) in enumerate(self._steps):
+            n = self.positions[i]
+            x0, eps = schedule.predict(
+                self._denoise(x, t, prepared), x, n, clipped_eps=self.clipped_eps
+            )  # (B, *A) each
+            x = a_prev * x0 + c_eps * eps  # (B, *A)
+            if i < last:
+                x = x + std * self._step_noise(step_noise, i, x)  # (B, *A)
+        return x
+
+    def extra_repr(self) -> str:
+        return super().extra_repr() + (f", eta={self.eta}" if self.eta else "")
+
+
+class DPMSolverSampler(_ODESampler):
+    """Deterministic DPM-Solver++(2M) over ``nfe`` evenly spread positions, the last into x0
+    (first order there, as diffusers' ``lower_order_final``), for DDPM and EDM teachers.
+
+    Its first step is DDIM's; every later step reuses the previous x0 estimate (2nd order, one
+    network call per step). ``clipped_eps`` as :class:`DDIMSampler` (DDPM teachers only).
+
+    >>> # DPMSolverSampler(policy, adapter, DiscreteSchedule.make(100), nfe=10)
+    """
+
+    def __init__(
+        self,
+        policy: nn.Module,
+        adapter: Adapter,
+        schedule: Schedule,
+        nfe: int,
+        *,
+        clipped_eps: bool = False,
+    ) -> None:
+        if not isinstance(schedule, Schedule):
+            raise InvalidType("schedule", "a Schedule", type(schedule).__name__)
+        solver = DPMSolverPP2M(clipped_eps=clipped_eps)
+        solver.check(schedule)
+        super().__init__(policy, adapter, schedule, nfe)
+        self.solver = solver
 
 
 class EDMSampler(_ODESampler):
@@ -331,6 +485,7 @@ __all__ = [
     "ConsistencySampler",
     "DDIMSampler",
     "DDPMSampler",
+    "DPMSolverSampler",
     "EDMSampler",
     "Sampler",
     "check_kinds",

@@ -484,10 +484,23 @@ class DiscreteSchedule(Schedule):
             return 1.0 / sb, -sa / sb
         return sb, sa  # v_prediction
 
-    def predict(self, model_out: Tensor, x_t: Tensor, n: Positions) -> tuple[Tensor, Tensor]:
-        """``(x0, eps)`` implied by a teacher output; x0 clipped when ``clip_sample`` is set.
+    def predict(
+        self, model_out: Tensor, x_t: Tensor, n: Positions, clipped_eps: bool = False
+    ) -> tuple[Tensor, Tensor]:
+        """``(x0, eps)`` implied by a teacher output at ``n >= 1``; x0 clipped when
+        ``clip_sample`` is set.
 
-        As diffusers' DDIM, eps is derived from the unclipped output.
+        ``clipped_eps=False`` (default, diffusers' DDIM default): eps is the one implied by the
+        *unclipped* output, so where clipping binds ``x_t != a x0 + b eps``. ``True`` (diffusers'
+        ``use_clipped_model_output=True``): eps is re-derived from the clipped x0,
+        ``eps = (x_t - a x0) / b``, so the pair is consistent with ``x_t`` again. Without
+        clipping (or where it does not bind) both give the same numbers.
+
+        >>> s = DiscreteSchedule.make(100, clip_sample=1.0)
+        >>> x, out = torch.full((1, 1), 0.5), torch.full((1, 1), -40.0)
+        >>> x0, eps = s.predict(out, x, 50, clipped_eps=True)
+        >>> x0.item(), round((s.noise_values(50)[0] * x0 + s.noise_values(50)[1] * eps).item(), 6)
+        (1.0, 0.5)
         """
         sa, sb = self._noise_coeffs(n, x_t)
         if self.prediction_type == "epsilon":
@@ -496,6 +509,10 @@ class DiscreteSchedule(Schedule):
             x0, eps = model_out, (x_t - sa * model_out) / sb
         else:
             x0, eps = sa * x_t - sb * model_out, sb * x_t + sa * model_out
+        if clipped_eps and self.clip_sample is not None:
+            x0 = self.clip(x0)
+            # the eps that x_t and the clipped x0 imply (b > 0 at every noisy position)
+            return x0, (x_t - sa * x0) / sb
         return self.clip(x0), eps
 
     def to_x0(self, model_out: Tensor, x_t: Tensor, n: Positions) -> Tensor:

@@ -1,8 +1,17 @@
 """Deterministic ODE steps from grid position ``n_from`` down to ``n_to`` (teacher solvers).
 
 * ``ddim`` (eta = 0) for discrete DDPM schedules;
+* ``dpmpp_2m`` (DPM-Solver++(2M): multistep, 2nd order, data prediction) for both kinds;
 * ``euler`` and ``heun`` (2nd order; Euler on the last step into sigma = 0, as EDM) for EDM
   sigma schedules.
+
+``clipped_eps`` (DDIM, DPM-Solver++): where the schedule clips x0, re-derive epsilon from the
+clipped x0 instead of keeping the network's (see
+:meth:`~policyprune.sampling.schedules.DiscreteSchedule.predict`).
+
+:meth:`ODESolver.step` is one step; :meth:`ODESolver.solve` walks a list of positions (a
+multistep solver reuses its earlier x0 estimates there; its first step is first order, and for
+DPM-Solver++ that first-order step is DDIM with the same ``clipped_eps``).
 
 A step takes a ``denoise(x, n)`` callable that returns the teacher's raw output at positions ``n``
 (the caller maps positions to network times and applies guidance, see :func:`guided`). Positions
@@ -24,12 +33,14 @@ Example:
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import ClassVar
+import math
+from collections.abc import Callable, Sequence
+from typing import Any, ClassVar
 
 import torch
 from torch import Tensor
 
+from ..errors import InvalidType, InvalidValue
 from .schedules import DiscreteSchedule, EDMSchedule, Positions, Schedule
 
 #: ``denoise(x, n) -> raw teacher output`` shaped like ``x``.
@@ -47,12 +58,54 @@ def _expect(schedule: Schedule, kind: type[Schedule], solver: str) -> None:
 
 
 class ODESolver:
-    """One deterministic step of the probability-flow ODE between two grid positions."""
+    """One deterministic step of the probability-flow ODE between two grid positions.
+
+    Args:
+        clipped_eps: re-derive epsilon from the clipped x0 (solvers that have an epsilon:
+            DDIM, DPM-Solver++); EDM solvers only accept ``False``.
+    """
 
     name: ClassVar[str]
     kinds: ClassVar[tuple[str, ...]]
     #: denoiser calls per step (Heun: 2, except into sigma = 0).
     calls: ClassVar[int] = 1
+    #: whether the solver has an epsilon that ``clipped_eps`` can re-derive.
+    has_eps: ClassVar[bool] = False
+
+    def __init__(self, clipped_eps: bool = False) -> None:
+        if not isinstance(clipped_eps, bool):
+            raise InvalidType(
+                "clipped_eps", "a bool", f"{type(clipped_eps).__name__} {clipped_eps!r}"
+            )
+        if clipped_eps and not self.has_eps:
+            raise InvalidValue(
+                "clipped_eps",
+                f"False for solver {self.name!r} (it steps an EDM teacher's x0, which is not "
+                "clipped)",
+                clipped_eps,
+            )
+        self.clipped_eps = clipped_eps
+
+    def check(self, schedule: Schedule) -> None:
+        """Raise :class:`~policyprune.errors.InvalidType` unless this solver can step
+        ``schedule``'s kind.
+
+        >>> DDIMSolver().check(EDMSchedule([1.0]))
+        Traceback (most recent call last):
+        ...
+        policyprune.errors.InvalidType: schedule: solver 'ddim' steps a discrete schedule, \
+expected a DiscreteSchedule, got EDMSchedule (kind 'sigma')
+        """
+        if schedule.kind not in self.kinds:
+            want = " or ".join(_KIND_CLASS[k] for k in self.kinds)
+            raise InvalidType(
+                "schedule",
+                want,
+                type(schedule).__name__,
+                message=f"schedule: solver {self.name!r} steps a {' or '.join(self.kinds)} "
+                f"schedule, expected a {want}, got {type(schedule).__name__} "
+                f"(kind {schedule.kind!r})",
+            )
 
     def step(
         self, denoise: Denoiser, schedule: Schedule, x: Tensor, n_from: Positions, n_to: Positions
@@ -60,8 +113,27 @@ class ODESolver:
         """``x`` at ``n_from`` -> the solver's estimate at ``n_to < n_from``: (B, ...)."""
         raise NotImplementedError
 
+    def solve(
+        self, denoise: Denoiser, schedule: Schedule, x: Tensor, path: Sequence[Positions]
+    ) -> Tensor:
+        """``x`` at ``path[0]`` stepped through ``path[1:]`` (decreasing positions): (B, ...).
+
+        One-step solvers chain :meth:`step`; multistep solvers override this.
+
+        >>> s = DiscreteSchedule.make(10, prediction_type="sample")
+        >>> DDIMSolver().solve(lambda x, n: torch.ones_like(x), s, torch.zeros(1), [10, 5, 0])
+        tensor([1.])
+        """
+        for n_from, n_to in zip(path[:-1], path[1:]):
+            x = self.step(denoise, schedule, x, n_from, n_to)  # (B, ...)
+        return x
+
     def __repr__(self) -> str:
-        return f"{type(self).__name__}()"
+        extra = "clipped_eps=True" if self.clipped_eps else ""
+        return f"{type(self).__name__}({extra})"
+
+
+_KIND_CLASS = {"discrete": "DiscreteSchedule", "sigma": "EDMSchedule"}
 
 
 class DDIMSolver(ODESolver):
@@ -74,14 +146,95 @@ class DDIMSolver(ODESolver):
 
     name = "ddim"
     kinds = ("discrete",)
+    has_eps = True
 
     def step(
         self, denoise: Denoiser, schedule: Schedule, x: Tensor, n_from: Positions, n_to: Positions
     ) -> Tensor:
         _expect(schedule, DiscreteSchedule, self.name)
-        x0, eps = schedule.predict(denoise(x, n_from), x, n_from)  # (B, ...) each
+        x0, eps = schedule.predict(
+            denoise(x, n_from), x, n_from, clipped_eps=self.clipped_eps
+        )  # (B, ...) each
         a, b = schedule._noise_coeffs(n_to, x)
         return a * x0 + b * eps  # (B, ...)
+
+
+def _log(v: Tensor | float) -> Tensor | float:
+    return torch.log(v) if isinstance(v, Tensor) else math.log(v)
+
+
+class DPMSolverPP2M(ODESolver):
+    """DPM-Solver++(2M): the multistep 2nd-order solver of the data-prediction ODE.
+
+    With ``x = a x0 + b eps`` (DDPM: ``a = sqrt(abar)``, ``b = sqrt(1 - abar)``; EDM: ``a = 1``,
+    ``b = sigma``) and ``lambda = log(a / b)``, a step from ``s`` to ``t`` (``h = lambda_t -
+    lambda_s``) is ``x_t = (b_t / b_s) x_s + (a_t - a_s b_t / b_s) D`` with ``D = x0_s`` (first
+    order: exactly DDIM) or, given the previous estimate ``x0_p`` at ``lambda_p``,
+    ``D = x0_s + (x0_s - x0_p) / (2 r)``, ``r = (lambda_s - lambda_p) / h`` (Lu et al. 2022).
+    A step into the clean position (``b_t = 0``) is first order: it returns ``x0_s``.
+
+    ``clipped_eps=False`` (default) replaces ``x_s`` by ``a_s x0_s + b_s eps_s`` with the
+    network's own epsilon (today's DDIM at first order); ``True`` keeps ``x_s`` itself, which is
+    the solver as published and as diffusers' ``DPMSolverMultistepScheduler`` with
+    thresholding. Where clipping does not bind the two are equal.
+
+    >>> s = DiscreteSchedule.make(10, prediction_type="sample")
+    >>> DPMSolverPP2M().solve(lambda x, n: torch.ones_like(x), s, torch.zeros(1), [10, 6, 3, 0])
+    tensor([1.])
+    """
+
+    name = "dpmpp_2m"
+    kinds = ("discrete", "sigma")
+    has_eps = True
+
+    def _data(
+        self, schedule: Schedule, out: Tensor, x: Tensor, n: Positions, a: Any, b: Any
+    ) -> tuple[Tensor, Tensor]:
+        # (clipped x0, the x_s the update starts from)
+        if isinstance(schedule, DiscreteSchedule):
+            x0, eps = schedule.predict(out, x, n, clipped_eps=self.clipped_eps)
+            if self.clipped_eps or schedule.clip_sample is None:
+                return x0, x
+            return x0, a * x0 + b * eps  # (B, ...) rebuilt with the network's epsilon
+        return schedule.to_x0(out, x, n), x
+
+    def _coeffs(self, schedule: Schedule, n: Positions, like: Tensor) -> tuple[Any, Any]:
+        return schedule._noise_coeffs(n, like)
+
+    def solve(
+        self, denoise: Denoiser, schedule: Schedule, x: Tensor, path: Sequence[Positions]
+    ) -> Tensor:
+        self.check(schedule)
+        prev: tuple[Tensor, Any] | None = None  # (x0, lambda) of the previous step
+        for n_from, n_to in zip(path[:-1], path[1:]):
+            a_s, b_s = self._coeffs(schedule, n_from, x)
+            a_t, b_t = self._coeffs(schedule, n_to, x)
+            x0, x_s = self._data(schedule, denoise(x, n_from), x, n_from, a_s, b_s)
+            lam_s = _log(a_s / b_s)
+            d = x0 if prev is None else self._second_order(x0, lam_s, prev, a_t, b_t)
+            x = (b_t / b_s) * x_s + (a_t - a_s * b_t / b_s) * d  # (B, ...)
+            prev = (x0, lam_s)
+        return x
+
+    @staticmethod
+    def _second_order(x0: Tensor, lam_s: Any, prev: tuple[Tensor, Any], a_t: Any, b_t: Any) -> Any:
+        x0_p, lam_p = prev
+        if not isinstance(b_t, Tensor):
+            if b_t == 0:
+                return x0  # into the clean point: first order (lambda_t = inf)
+            r = (lam_s - lam_p) / (math.log(a_t / b_t) - lam_s)
+            return x0 + (x0 - x0_p) / (2 * r)
+        clean = b_t <= 0
+        safe_b = torch.where(clean, torch.ones_like(b_t), b_t)
+        r = (lam_s - lam_p) / (torch.log(a_t / safe_b) - lam_s)
+        r = torch.where(clean, torch.ones_like(r), r)
+        return torch.where(clean, x0, x0 + (x0 - x0_p) / (2 * r))  # (B, ...)
+
+    def step(
+        self, denoise: Denoiser, schedule: Schedule, x: Tensor, n_from: Positions, n_to: Positions
+    ) -> Tensor:
+        """One step without history: first order (DDIM with the same ``clipped_eps``)."""
+        return self.solve(denoise, schedule, x, [n_from, n_to])
 
 
 class EulerSolver(ODESolver):
@@ -137,7 +290,10 @@ class HeunSolver(ODESolver):
         return torch.where(s_to > 0, x_heun, x_euler)  # (B, ...)
 
 
-SOLVERS: dict[str, type[ODESolver]] = {c.name: c for c in (DDIMSolver, EulerSolver, HeunSolver)}
+#: The ODE solvers by name: the one list of solver names (configs and samplers read it).
+SOLVERS: dict[str, type[ODESolver]] = {
+    c.name: c for c in (DDIMSolver, DPMSolverPP2M, EulerSolver, HeunSolver)
+}
 
 
 def default_solver(schedule: Schedule) -> str:
@@ -159,8 +315,11 @@ def default_skip(schedule: Schedule) -> int:
     return n // 10 if n % 10 == 0 else 1
 
 
-def get_solver(name: str | None, schedule: Schedule) -> ODESolver:
+def get_solver(name: str | None, schedule: Schedule, *, clipped_eps: bool = False) -> ODESolver:
     """The ODE solver called ``name`` for ``schedule``'s kind (``None``: the default).
+
+    An unknown or stochastic name is a ``ValueError``; a known solver that cannot step this
+    schedule's kind (``euler`` on a DDPM teacher) is a ``TypeError``.
 
     >>> get_solver(None, DiscreteSchedule.make(100)).name
     'ddim'
@@ -168,7 +327,7 @@ def get_solver(name: str | None, schedule: Schedule) -> ODESolver:
     Traceback (most recent call last):
     ...
     ValueError: solver='ddpm': a stochastic sampler, not an ODE solver; consistency distillation \
-needs a deterministic step. Expected one of ['ddim'] for a discrete schedule, got 'ddpm'
+needs a deterministic step. Expected one of ['ddim', 'dpmpp_2m'] for a discrete schedule, got 'ddpm'
     """
     if name is None:
         name = default_solver(schedule)
@@ -179,11 +338,15 @@ needs a deterministic step. Expected one of ['ddim'] for a discrete schedule, go
             f"distillation needs a deterministic step. Expected one of {allowed} for a "
             f"{schedule.kind} schedule, got {name!r}"
         )
-    if name not in allowed:
-        raise ValueError(
-            f"solver: expected one of {allowed} for a {schedule.kind} schedule, got {name!r}"
+    if name not in SOLVERS:
+        raise InvalidValue(
+            "solver",
+            f"one of {allowed} for a {schedule.kind} schedule",
+            repr(name),
         )
-    return SOLVERS[name]()
+    solver = SOLVERS[name](clipped_eps=clipped_eps)
+    solver.check(schedule)
+    return solver
 
 
 def guided(denoise_cond: Denoiser, denoise_uncond: Denoiser, w: float) -> Denoiser:
@@ -207,6 +370,7 @@ __all__ = [
     "SOLVERS",
     "STOCHASTIC",
     "DDIMSolver",
+    "DPMSolverPP2M",
     "Denoiser",
     "EulerSolver",
     "HeunSolver",
