@@ -439,3 +439,89 @@ def test_dpt_encoder_only_horizon_and_example_inputs():
     assert adapter.denoise(m, inp.sample, inp.t, inp.cond).shape == (2, 8, 2)
     del m.horizon  # a stand-in without the attribute: read off pos_emb and time_as_cond
     assert adapter.horizon(m) == 8
+
+
+# ---- item 10: MDT-V without AdaLN conditioning (upstream's default) -----------------------------
+MDTV_SMALL = UPSTREAM / "mdtv" / "small"
+
+
+def mdtv_no_ada():
+    """The MDT-V small config with use_ada_conditioning=False, fixture weights (minus AdaLN)."""
+    from safetensors.torch import load_file
+
+    from policyprune.adapters.mdtv.model import GCDenoiser as MDTVDenoiser
+    from policyprune.adapters.mdtv.model import MDTVTransformer
+
+    case = json.loads((MDTV_SMALL / "case.json").read_text())
+    kwargs = dict(case["kwargs"], use_ada_conditioning=False)
+    model = MDTVDenoiser(MDTVTransformer(**kwargs), **case["wrapper"]["kwargs"]).eval()
+    weights = load_file(MDTV_SMALL / "weights.safetensors")
+    plain = {k: v for k, v in weights.items() if ".adaLN_zero." not in k}
+    model.load_state_dict(plain, strict=True)
+    upstream_keys = [k for k, _, _ in json.loads((MDTV_SMALL / "state_dict.json").read_text())]
+    return model, [k for k in upstream_keys if ".adaLN_zero." not in k]
+
+
+def upstream_no_ada_forward(m, state, action, goal, sigma):
+    """Upstream's MDTVTransformer forward for use_ada_conditioning=False, composed by hand from
+    the submodules: encoder input [sigma token, goal, states]; decoder blocks
+    x += attn(ln_1 x); x += cross_att(ln3 x, ctx); x += mlp(ln_2 x); EDM wrapper around it."""
+    inner, sd = m.inner_model, m.sigma_data
+    c_skip, c_out, c_in = (
+        v[:, None, None]
+        for v in (
+            sd**2 / (sigma**2 + sd**2),
+            sigma * sd / (sigma**2 + sd**2) ** 0.5,
+            1 / (sigma**2 + sd**2) ** 0.5,
+        )
+    )
+    emb_t = inner.sigma_emb((sigma.log() / 4)[:, None])  # (B, 1, D)
+    goal_net = inner.lang_emb if state.get("modality") == "lang" else inner.goal_emb
+    seq = torch.cat([emb_t, goal_net(goal), inner.tok_emb(state["state_images"])], dim=1)
+    for blk in inner.encoder.blocks:
+        seq = seq + blk.attn(blk.ln_1(seq))
+        seq = seq + blk.mlp(blk.ln_2(seq))
+    ctx = inner.encoder.ln(seq)
+    x = inner.action_emb(action * c_in)
+    for blk in inner.decoder.blocks:
+        x = x + blk.attn(blk.ln_1(x))
+        x = x + blk.cross_att(blk.ln3(x), ctx)
+        x = x + blk.mlp(blk.ln_2(x))
+    return inner.action_pred(inner.decoder.ln(x)) * c_out + action * c_skip
+
+
+def test_mdtv_without_ada_conditioning_is_upstreams_layout_and_forward():
+    model, upstream_keys = mdtv_no_ada()
+    assert list(model.state_dict()) == upstream_keys  # upstream's keys, in upstream's order
+    g = torch.Generator().manual_seed(0)
+    for modality in ("lang", "vis"):
+        state = {"state_images": torch.randn(3, 3, 384, generator=g), "modality": modality}
+        action, goal = torch.randn(3, 10, 7, generator=g), torch.randn(3, 1, 512, generator=g)
+        sigma = torch.tensor([0.002, 0.7, 40.0])
+        with torch.no_grad():
+            out = model(state, action, goal, sigma)
+            want = upstream_no_ada_forward(model, state, action, goal, sigma)
+        torch.testing.assert_close(out, want, rtol=0, atol=1e-5)
+        with torch.no_grad():  # the encoder reads sigma now
+            a = model.encode(state, goal, sigma=sigma)
+            b = model.encode(state, goal, sigma=sigma * 2)
+        assert a.shape == (3, 5, 64) and not torch.allclose(a, b)
+    with pytest.raises(ValueError, match="sigma: required"):
+        model.encode(state, goal)
+
+
+def test_mdtv_adapter_does_not_hoist_a_sigma_dependent_encoder():
+    from policyprune.adapters.mdtv.adapter import MDTVAdapter
+
+    model, _ = mdtv_no_ada()
+    adapter = pp.get_adapter(model)
+    assert isinstance(adapter, MDTVAdapter)
+    inp = adapter.example_inputs(model, 2, torch.Generator().manual_seed(1))
+    prepared = adapter.prepare_condition(model, inp.cond)
+    assert "context" not in prepared
+    with torch.no_grad():
+        got = adapter.denoise_prepared(model, inp.sample, inp.t, prepared)
+        want = adapter.denoise(model, inp.sample, inp.t, inp.cond)
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
+    dec = adapter.block_groups(model)[1]
+    assert not any("adaLN" in k for k in adapter.score_matrices(model, dec.blocks[0]))

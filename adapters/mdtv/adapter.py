@@ -37,7 +37,8 @@ The encoder sees neither sigma nor the action, so :meth:`MDTVAdapter.prepare_con
 runs only the decoder (``policy.denoise_encoded``). Policies without ``encode`` /
 ``denoise_encoded`` (upstream's wrapper) fall back to the plain forward, as does a stand-in that
 is not an ``nn.Module`` (the distiller's forward-through proxy of a DDP-wrapped student, whose
-forward must run through the wrapper).
+forward must run through the wrapper). With ``use_ada_conditioning=False`` (upstream's default; sigma is the encoder's first token)
+nothing is hoisted: every call runs the plain forward.
 
 Gates resample at each call of ``inner_model.encoder`` (:meth:`MDTVAdapter.denoiser_module`): it
 runs once per plain denoiser call and once per chunk on the hoisted path, before any gated block.
@@ -223,6 +224,8 @@ class MDTVAdapter(Adapter):
         encode = getattr(policy, "encode", None)
         if not isinstance(policy, nn.Module) or not callable(encode):
             return dict(cond)
+        if not getattr(getattr(policy, "inner_model", None), "use_ada_conditioning", True):
+            return dict(cond)  # the encoder reads sigma (its noise token): nothing to hoist
         return {**cond, "context": encode(self._state(cond), cond["goal"])}  # (B, S, D)
 
     def denoise_prepared(

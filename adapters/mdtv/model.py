@@ -352,6 +352,43 @@ class MDTVNoiseDecoderBlock(nn.Module):
         return x + self.mlp(self.ln_2(x))  # (B, T, D)
 
 
+class MDTVPlainDecoderBlock(nn.Module):
+    """Decoder block for ``use_ada_conditioning=False`` (upstream's plain pre-LN ``Block``).
+
+    ``x = x + attn(LN1(x))`` (causal), ``x = x + cross_att(LN3(x), context)`` (causal, top-left
+    aligned), ``x = x + mlp(LN2(x))``. The noise level reaches it only through the encoder
+    context (its noise token). Same call signature as :class:`MDTVDecoderBlock`; ``c`` is
+    ignored. No AdaLN weights, so its keys are upstream's ``Block`` keys.
+
+    >>> blk = MDTVPlainDecoderBlock(32, 4)
+    >>> blk(torch.randn(2, 10, 32), None, torch.randn(2, 5, 32)).shape
+    torch.Size([2, 10, 32])
+    """
+
+    def __init__(
+        self,
+        embed_dim: int,
+        n_heads: int,
+        attn_pdrop: float = 0.0,
+        resid_pdrop: float = 0.0,
+        mlp_pdrop: float = 0.0,
+        bias: bool = False,
+    ) -> None:
+        super().__init__()
+        self.ln_1 = nn.LayerNorm(embed_dim, bias=bias)
+        self.attn = MDTVAttention(embed_dim, n_heads, attn_pdrop, resid_pdrop, True, bias)
+        self.cross_att = MDTVAttention(embed_dim, n_heads, attn_pdrop, resid_pdrop, True, bias)
+        self.ln3 = nn.LayerNorm(embed_dim)  # a plain LayerNorm upstream too (always a bias)
+        self.ln_2 = nn.LayerNorm(embed_dim, bias=bias)
+        self.mlp = MDTVMLP(embed_dim, bias, mlp_pdrop)
+
+    def forward(self, x: Tensor, c: Tensor | None, context: Tensor) -> Tensor:
+        """``x`` (B, T, D), ``c`` unused, ``context`` (B, S, D) -> (B, T, D)."""
+        x = x + self.attn(self.ln_1(x))  # (B, T, D)
+        x = x + self.cross_att(self.ln3(x), context)  # (B, T, D)
+        return x + self.mlp(self.ln_2(x))  # (B, T, D)
+
+
 class MDTVEncoder(nn.Module):
     """``blocks`` (``nn.ModuleList`` of :class:`MDTVEncoderBlock`) then a final LayerNorm ``ln``.
 
@@ -403,9 +440,14 @@ class MDTVDecoder(nn.Module):
         mlp_pdrop: float = 0.0,
         bias: bool = False,
         use_noise_encoder: bool = False,
+        use_ada_conditioning: bool = True,
     ) -> None:
         super().__init__()
-        block_cls = MDTVNoiseDecoderBlock if use_noise_encoder else MDTVDecoderBlock
+        # As upstream: without AdaLN conditioning the decoder is made of plain blocks, and
+        # use_noise_encoder has no effect.
+        block_cls: type[nn.Module] = MDTVPlainDecoderBlock
+        if use_ada_conditioning:
+            block_cls = MDTVNoiseDecoderBlock if use_noise_encoder else MDTVDecoderBlock
         self.blocks = nn.ModuleList(
             block_cls(embed_dim, n_heads, attn_pdrop, resid_pdrop, mlp_pdrop, bias)
             for _ in range(n_layers)
@@ -436,8 +478,14 @@ class MDTVTransformer(nn.Module):
     """MDT-V score network: goal + state tokens -> encoder; noisy actions + sigma -> decoder.
 
     Constructor arguments are the upstream ones, with the upstream defaults. Options this
-    re-implementation does not provide (``use_rot_embed``, ``rotary_xpos``,
-    ``use_ada_conditioning=False``) raise :class:`UnsupportedOptionError` naming the field.
+    re-implementation does not provide (``use_rot_embed``, ``rotary_xpos``) raise
+    :class:`UnsupportedOptionError` naming the field.
+
+    ``use_ada_conditioning=True`` (the MDT-V configuration): the decoder blocks are modulated by
+    the noise embedding (AdaLN) and the encoder sees no sigma. ``False`` (upstream's default):
+    the noise embedding is the encoder's first token (``[sigma, goal, states]``) and the decoder
+    blocks are plain pre-LN blocks, so the encoder context depends on sigma and
+    :meth:`encode` needs it.
     ``device`` only places the module. ``pos_emb`` and ``proprio_emb`` exist (they are in upstream
     checkpoints) but this forward does not use them, exactly as upstream; ``use_abs_pos_emb`` is
     stored and has no effect, as upstream.
@@ -537,12 +585,6 @@ class MDTVTransformer(nn.Module):
             )
         if rotary_xpos:
             raise UnsupportedOptionError("rotary_xpos=True: not implemented (needs use_rot_embed)")
-        if not use_ada_conditioning:
-            raise UnsupportedOptionError(
-                "use_ada_conditioning=False (the upstream default) is not implemented: that "
-                "variant prepends the sigma token to the encoder input and uses a different "
-                "decoder; pass use_ada_conditioning=True (the MDT-V configuration)"
-            )
 
         self.device = device
         self.obs_dim = obs_dim
@@ -588,6 +630,7 @@ class MDTVTransformer(nn.Module):
             mlp_pdrop,
             bias,
             use_noise_encoder,
+            use_ada_conditioning,
         )
         self.proprio_emb = nn.Sequential(  # unused (no 'state_obs' input), kept
             nn.Linear(proprio_dim, 2 * embed_dim), nn.Mish(), nn.Linear(2 * embed_dim, embed_dim)
@@ -674,13 +717,29 @@ class MDTVTransformer(nn.Module):
         return self.sigma_emb((sigma.log() / 4)[:, None])  # (B, 1, D)
 
     # ---- forward -----------------------------------------------------------------------------
-    def encode(self, state: Mapping[str, Any], goal: Tensor, uncond: bool = False) -> Tensor:
-        """Encoder output (B, goal_seq_len + n_state_tokens, D); independent of sigma and action.
+    def encode(
+        self,
+        state: Mapping[str, Any],
+        goal: Tensor,
+        uncond: bool = False,
+        sigma: Tensor | None = None,
+    ) -> Tensor:
+        """Encoder output (B, [1 +] goal_seq_len + n_state_tokens, D).
 
+        With ``use_ada_conditioning`` it is independent of sigma and action (``sigma`` is
+        ignored); without it the noise token leads the sequence and ``sigma`` (B,) is required.
         ``state["modality"] == "lang"`` routes the goal through ``lang_emb``, any other value
         (or no modality) through ``goal_emb``. ``uncond=True`` zeroes the goal.
         """
         images = self._state_images(state)  # (B, N, obs_dim)
+        noise_token = None
+        if not self.use_ada_conditioning:
+            if sigma is None:
+                raise ValueError(
+                    "sigma: required by encode() with use_ada_conditioning=False (the encoder's "
+                    "first token is the noise embedding)"
+                )
+            noise_token = self.embed_sigma(_check_sigma(sigma, images.shape[0]))  # (B, 1, D)
         goal = self._prepare_goal(goal, images.shape[0], uncond)  # (B, Tg, goal_dim)
         state_tokens = self.tok_emb(images)  # (B, N, D)
         if self.use_modality_encoder and state.get("modality") == "lang":
@@ -692,7 +751,9 @@ class MDTVTransformer(nn.Module):
         else:
             # Upstream then appends the goal after the states (through the embedding dropout).
             seq = torch.cat([state_tokens, self.drop(goal_tokens)], dim=1)  # (B, N + Tg, D)
-        return self.encoder(seq)  # (B, Tg + N, D)
+        if noise_token is not None:
+            seq = torch.cat([noise_token, seq], dim=1)  # (B, 1 + Tg + N, D), as upstream
+        return self.encoder(seq)  # (B, S, D)
 
     def decode(self, action: Tensor, sigma: Tensor, context: Tensor) -> Tensor:
         """Predict from the (c_in-scaled) noisy ``action`` (B, T, A), ``sigma`` (B,) and the
@@ -715,8 +776,8 @@ class MDTVTransformer(nn.Module):
         sigma: Tensor,
         uncond: bool = False,
     ) -> Tensor:
-        """``decode(action, sigma, encode(state, goal))``: (B, T, A)."""
-        return self.decode(action, sigma, self.encode(state, goal, uncond))
+        """``decode(action, sigma, encode(state, goal[, sigma]))``: (B, T, A)."""
+        return self.decode(action, sigma, self.encode(state, goal, uncond, sigma=sigma))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -771,9 +832,18 @@ class GCDenoiser(nn.Module):
         # (B,) -> (B, 1, 1) so each sample's scale multiplies its whole action chunk.
         return c_skip[:, None, None], c_out[:, None, None], c_in[:, None, None]
 
-    def encode(self, state: Mapping[str, Any], goal: Tensor, uncond: bool = False) -> Any:
-        """The inner network's encoder context; reuse it across denoising steps."""
-        return self.inner_model.encode(state, goal, uncond)
+    def encode(
+        self,
+        state: Mapping[str, Any],
+        goal: Tensor,
+        uncond: bool = False,
+        sigma: Tensor | None = None,
+    ) -> Any:
+        """The inner network's encoder context; reuse it across denoising steps (only with
+        ``use_ada_conditioning``: otherwise it depends on ``sigma``, which is then required)."""
+        if getattr(self.inner_model, "use_ada_conditioning", True):
+            return self.inner_model.encode(state, goal, uncond)
+        return self.inner_model.encode(state, goal, uncond, sigma=sigma)
 
     def denoise_encoded(self, action: Tensor, sigma: Tensor, context: Any) -> Tensor:
         """The denoised action (B, T, A) from the noisy ``action`` and a precomputed context."""
