@@ -232,6 +232,9 @@ def test_lowdim_checkpoint_loads_ema_weights_schedule_normalizer_meta(ckpt):
     assert loaded.obs_encoder is None
     assert loaded.config["training"]["checkpoint_every"] == 50  # plain, resolved values
     assert loaded.config["optimizer"]["betas"] == [0.9, 0.95]
+    rebuilt = TransformerForDiffusion(**loaded.model_kwargs)  # the kwargs rebuild the denoiser
+    assert list(rebuilt.state_dict()) == list(den.state_dict())
+    assert loaded.model_kwargs["cond_dim"] == OBS_DIM and loaded.model_kwargs["n_layer"] == 2
 
 
 def test_ema_false_loads_the_live_weights(ckpt):

@@ -396,7 +396,8 @@ class DiffusionPolicyCheckpoint:
     normalizer: Normalizer
     obs_encoder: Any  # image policies only (not supported yet: always None)
     meta: CheckpointMeta
-    config: dict[str, Any]
+    config: dict[str, Any]  # the whole workspace config, plain
+    model_kwargs: dict[str, Any]  # TransformerForDiffusion(**model_kwargs) rebuilds the denoiser
 
 
 _MODEL_FIELDS = {
@@ -623,7 +624,9 @@ def load_checkpoint(path: str | os.PathLike, ema: bool = True) -> DiffusionPolic
         weights=which,
         skipped_pickles=tuple(payload["skipped_pickles"]),
     )
-    return DiffusionPolicyCheckpoint(denoiser, schedule, normalizer, None, meta, dict(cfg))
+    return DiffusionPolicyCheckpoint(
+        denoiser, schedule, normalizer, None, meta, dict(cfg), dict(kwargs)
+    )
 
 
 #: ``policyprune.load_diffusion_policy`` (a lazy alias).
