@@ -8,7 +8,9 @@ a. where the repeated transformer blocks are (ordered :class:`BlockGroup` s of :
 b. which weight matrices of a block an importance score reads (packed q/k/v sliced apart);
 c. how one denoiser call is made from ``(noisy_action, t_or_sigma, conditioning)`` and how to
    build example inputs of the right shapes;
-d. how blocks are removed physically while keeping the module consistent.
+d. how blocks are removed physically while keeping the module consistent;
+e. whether blocks are tied in units that must be kept or dropped together
+   (:meth:`Adapter.pruning_unit`, e.g. pairs when roles alternate with the block index).
 
 Conditioning is always a ``dict`` of named entries: tensors (batch first) and static Python values
 (e.g. MDT-V's ``modality`` string). Export flattens the tensor entries and bakes the static ones.
@@ -25,7 +27,9 @@ Example:
 
 from __future__ import annotations
 
+import functools
 import importlib.metadata
+import itertools
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar, Literal
@@ -33,40 +37,92 @@ from typing import Any, ClassVar, Literal
 import torch
 from torch import Tensor, nn
 
+from .errors import InvalidType, InvalidValue, check_int
+
 Conditioning = dict[str, Any]
 TimeKind = Literal["discrete", "sigma"]
 
 
 @dataclass(frozen=True)
 class Block:
-    """One repeated block: its module path in the policy and its index inside its group.
+    """One pruning unit: a repeated block (its module path and its index inside its group), or
+    several tied blocks kept or dropped together (``members``: every module path of the unit,
+    the first being ``path``; empty for a single block).
 
     >>> Block("decoder.layers.3", 3).index
     3
+    >>> Block("blocks.2", 1, ("blocks.2", "blocks.3")).paths
+    ('blocks.2', 'blocks.3')
     """
 
     path: str
     index: int
+    members: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.members and self.members[0] != self.path:
+            raise InvalidValue(
+                f"block {self.path!r} members", f"a tuple starting with {self.path!r}",
+                repr(self.members),
+            )
+
+    @property
+    def paths(self) -> tuple[str, ...]:
+        """Module paths of the blocks this unit gates and removes."""
+        return self.members or (self.path,)
 
 
 @dataclass(frozen=True)
 class BlockGroup:
-    """An ordered run of repeated blocks held by one container (``nn.ModuleList``).
+    """An ordered run of pruning units held by one container (``nn.ModuleList``).
 
     ``name`` is the key schemes and results use (``"decoder"``); ``container`` is the module path
-    of the list itself (``"decoder.layers"``).
+    of the list itself (``"decoder.layers"``); ``unit`` is the number of consecutive blocks in
+    each entry of ``blocks`` (1 unless the adapter declares a :meth:`Adapter.pruning_unit`).
 
     >>> g = BlockGroup("decoder", "decoder.layers", (Block("decoder.layers.0", 0),))
-    >>> len(g), g.blocks[0].path
-    (1, 'decoder.layers.0')
+    >>> len(g), g.blocks[0].path, g.unit
+    (1, 'decoder.layers.0', 1)
     """
 
     name: str
     container: str
     blocks: tuple[Block, ...]
+    unit: int = 1
 
     def __len__(self) -> int:
         return len(self.blocks)
+
+
+def as_units(group: BlockGroup, unit: int) -> BlockGroup:
+    """``group`` with every ``unit`` consecutive blocks tied into one :class:`Block`.
+
+    >>> g = BlockGroup("b", "b", tuple(Block(f"b.{i}", i) for i in range(4)))
+    >>> [b.paths for b in as_units(g, 2).blocks]
+    [('b.0', 'b.1'), ('b.2', 'b.3')]
+    """
+    check_int(f"pruning unit of block group {group.name!r}", unit, low=1)
+    if unit == group.unit:
+        return group
+    if group.unit != 1:
+        raise InvalidValue(
+            f"pruning unit of block group {group.name!r}",
+            f"the unit it already has ({group.unit})", unit,
+        )
+    if len(group) % unit:
+        raise InvalidValue(
+            f"pruning unit of block group {group.name!r}",
+            f"a divisor of its {len(group)} blocks", unit,
+        )
+    units = tuple(
+        Block(
+            group.blocks[i * unit].path,
+            i,
+            tuple(b.path for b in group.blocks[i * unit : (i + 1) * unit]),
+        )
+        for i in range(len(group) // unit)
+    )
+    return BlockGroup(group.name, group.container, units, unit)
 
 
 @dataclass
@@ -127,23 +183,127 @@ def attention_matrices(attn: nn.Module, prefix: str) -> dict[str, Tensor]:
     return out
 
 
+def _unit_aware_groups(fn: Callable) -> Callable:
+    # Applies the adapter's declared pruning unit to whatever block_groups returns, so every
+    # caller (scheme, gates, scores, finalize) sees units without knowing about them.
+    @functools.wraps(fn)
+    def block_groups(self: Adapter, policy: nn.Module) -> list[BlockGroup]:
+        return [as_units(g, self.pruning_unit(policy, g)) for g in fn(self, policy)]
+
+    block_groups._unit_aware = True  # type: ignore[attr-defined]
+    return block_groups
+
+
+def _members(block: Block) -> list[tuple[int, Block]]:
+    # (position in the unit, one block of the unit as its own Block, indexed in the raw list)
+    n = len(block.paths)
+    return [(k, Block(path, block.index * n + k)) for k, path in enumerate(block.paths)]
+
+
+def _unit_aware_matrices(fn: Callable) -> Callable:
+    # A unit's matrices are its members', named "<position>.<name>".
+    @functools.wraps(fn)
+    def score_matrices(self: Adapter, policy: nn.Module, block: Block) -> dict[str, Tensor]:
+        if len(block.paths) == 1:
+            return fn(self, policy, block)
+        return {
+            f"{k}.{name}": w
+            for k, member in _members(block)
+            for name, w in fn(self, policy, member).items()
+        }
+
+    score_matrices._unit_aware = True  # type: ignore[attr-defined]
+    return score_matrices
+
+
+def _unit_aware_weights(fn: Callable) -> Callable:
+    @functools.wraps(fn)
+    def matrix_weights(
+        self: Adapter, policy: nn.Module, block: Block, names: list[str]
+    ) -> dict[str, float] | None:
+        if len(block.paths) == 1:
+            return fn(self, policy, block, names)
+        out: dict[str, float] = {}
+        for k, member in _members(block):
+            own = [n.partition(".")[2] for n in names if n.startswith(f"{k}.")]
+            weights = fn(self, policy, member, own) or {}
+            out.update({f"{k}.{n}": float(weights.get(n, 1.0)) for n in own})
+        return out
+
+    matrix_weights._unit_aware = True  # type: ignore[attr-defined]
+    return matrix_weights
+
+
+def _unit_aware_pairs(fn: Callable) -> Callable:
+    @functools.wraps(fn)
+    def mlp_pairs(self: Adapter, policy: nn.Module, block: Block) -> list:
+        if len(block.paths) == 1:
+            return fn(self, policy, block)
+        return [pair for _, member in _members(block) for pair in fn(self, policy, member)]
+
+    mlp_pairs._unit_aware = True  # type: ignore[attr-defined]
+    return mlp_pairs
+
+
+_UNIT_AWARE = {
+    "block_groups": _unit_aware_groups,
+    "score_matrices": _unit_aware_matrices,
+    "matrix_weights": _unit_aware_weights,
+    "mlp_pairs": _unit_aware_pairs,
+}
+
+
 class Adapter:
     """Base class of family adapters; subclass it and :func:`register_adapter` the subclass.
 
+    This class is the whole contract between the generic code and a model family: the generic
+    code calls nothing on an adapter that is not a method or attribute documented here.
+
     Required: :attr:`name`, :meth:`match`, :meth:`block_groups`, :meth:`score_matrices`,
-    :meth:`denoise`, :meth:`example_inputs`. The rest have generic defaults that fit any block
-    list whose blocks take the residual stream as their first positional argument.
+    :meth:`denoise`. Needed for sampling, export, analysis and the :func:`~policyprune.finalize`
+    self-check (or pass ``example_inputs=`` there): :meth:`example_inputs`. The rest have
+    defaults that fit any block list whose blocks take the residual stream as their first
+    positional argument:
+
+    ====================  ====================================================================
+    ``block_identity``    what a bypassed block returns (default: its first positional input)
+    ``apply_block_mask``  ``x + m * (out - x)``, batch first
+    ``denoiser_module``   the module called once per denoiser call (default: the policy)
+    ``pruning_unit``      how many consecutive blocks are kept or dropped together (1)
+    ``matrix_weights``    per-matrix weights of the score sum (none)
+    ``mlp_pairs``         (up, down) pairs for the optional width stage (none)
+    ``prepare_condition`` work done once per action chunk (none); ``denoise_prepared``
+    ``action_shape``      from :meth:`example_inputs`
+    ``remove_blocks``     rebuild the container without the dropped blocks
+    ``on_depth_changed``  update a ``num_layers`` int on the container's parent
+    ``active_parameters`` parameters one call reads when fewer than all (MoE; default ``None``)
+    ``presets``           named model factories for ``policyprune analyze`` (none)
+    ====================  ====================================================================
+
+    When :meth:`pruning_unit` is more than 1, :meth:`block_groups` returns units (each
+    :class:`Block` lists its ``members``), and :meth:`score_matrices`, :meth:`matrix_weights`
+    and :meth:`mlp_pairs` are called per member and merged: subclasses write them for one
+    block and this class applies the unit.
 
     >>> class Mine(Adapter):
     ...     name = "mine"
     ...     def match(self, policy): return None if hasattr(policy, "blocks") else "no `blocks`"
     >>> Mine().match(torch.nn.Linear(2, 2))
     'no `blocks`'
+    >>> Mine().pruning_unit(torch.nn.Linear(2, 2), None), Mine().presets()
+    (1, {})
     """
 
     name: ClassVar[str] = ""
     #: "discrete" (integer DDPM step index, as DP-T) or "sigma" (continuous EDM noise level).
     time_kind: ClassVar[TimeKind] = "discrete"
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        for attr, wrap in _UNIT_AWARE.items():
+            own = cls.__dict__.get(attr)
+            if callable(own) and not getattr(own, "_unit_aware", False):
+                setattr(cls, attr, wrap(own))
 
     # ---- (a) discovery -------------------------------------------------------------------
     def match(self, policy: nn.Module) -> str | None:
@@ -155,8 +315,17 @@ class Adapter:
         return self.match(policy) is None
 
     def block_groups(self, policy: nn.Module) -> list[BlockGroup]:
-        """Ordered groups of repeated blocks."""
+        """Ordered groups of repeated blocks (tied into units by :meth:`pruning_unit`)."""
         raise NotImplementedError
+
+    def pruning_unit(self, policy: nn.Module, group: BlockGroup) -> int:
+        """How many consecutive blocks of ``group`` are kept or dropped together (default 1).
+
+        Declare more when a block's role depends on its index, e.g. 2 when even blocks
+        cross-attend and odd ones self-attend (GR00T's action head): the N:M scheme, the gates
+        and the cut then work on pairs, so the survivors keep their parity.
+        """
+        return 1
 
     def denoiser_module(self, policy: nn.Module) -> nn.Module:
         """The module whose every call is one denoiser call (gates resample per call)."""
@@ -215,8 +384,16 @@ class Adapter:
     def example_inputs(
         self, policy: nn.Module, batch: int = 1, generator: torch.Generator | None = None
     ) -> DenoiserInputs:
-        """Random inputs of the right shapes for one denoiser call."""
-        raise NotImplementedError
+        """Random inputs of the right shapes for one denoiser call.
+
+        Raises ``NotImplementedError`` when the adapter cannot know the shapes; the APIs that
+        need them then take ``example_inputs=`` (a :class:`DenoiserInputs`) instead.
+        """
+        raise NotImplementedError(
+            f"adapter {self.name!r} cannot build example inputs for {type(policy).__name__}; "
+            "pass example_inputs=DenoiserInputs(sample, t, cond) or give the adapter an "
+            "example_inputs method (docs/adapters.md)"
+        )
 
     def action_shape(self, policy: nn.Module) -> tuple[int, ...]:
         """Shape of one sample's action chunk, e.g. ``(horizon, action_dim)``."""
@@ -224,67 +401,248 @@ class Adapter:
 
     # ---- (d) physical removal ------------------------------------------------------------
     def remove_blocks(self, policy: nn.Module, group: BlockGroup, keep: list[int]) -> None:
-        """Keep only the blocks ``keep`` (indices into ``group``) of the group's container."""
+        """Keep only the units ``keep`` (indices into ``group.blocks``) of the group's container.
+
+        Children of the container that are not in the group (a group covering part of a list)
+        stay where they are; the order of what remains is unchanged.
+        """
         container = get_submodule(policy, group.container)
         if not isinstance(container, (nn.ModuleList, nn.Sequential)):
-            raise TypeError(
-                f"{group.container}: expected nn.ModuleList or nn.Sequential, "
-                f"got {type(container).__name__}"
+            raise InvalidType(
+                f"container of block group {group.name!r} ({group.container})",
+                "nn.ModuleList or nn.Sequential", type(container).__name__,
+                "override Adapter.remove_blocks for other containers",
             )
-        bad = [i for i in keep if not 0 <= i < len(container)]
-        if bad or len(set(keep)) != len(keep) or not keep:
-            raise ValueError(
-                f"keep for group {group.name!r}: expected distinct indices in "
-                f"[0, {len(container)}), at least one, got {keep}"
+        if (
+            not isinstance(keep, (list, tuple))
+            or not keep
+            or len(set(keep)) != len(keep)
+            or not all(isinstance(i, int) and 0 <= i < len(group) for i in keep)
+        ):
+            raise InvalidValue(
+                f"keep for group {group.name!r}",
+                f"distinct indices in [0, {len(group)}), at least one", keep,
             )
-        kept = [container[i] for i in sorted(keep)]
-        parent_path, _, attr = group.container.rpartition(".")
-        parent = get_submodule(policy, parent_path)
-        rebuilt = (
-            nn.Sequential(*kept) if isinstance(container, nn.Sequential) else nn.ModuleList(kept)
-        )
-        setattr(parent, attr, rebuilt)
+        dropped = {
+            _child_key(container, group, path)
+            for i, block in enumerate(group.blocks)
+            if i not in keep
+            for path in block.paths
+        }
+        # In place, so the container keeps its class and attributes and the root module itself
+        # can be the container; a ModuleList's (or an unnamed Sequential's) keys are renumbered.
+        kept = [(k, child) for k, child in container._modules.items() if k not in dropped]
+        renumber = all(k.isdigit() for k, _ in kept)
+        container._modules.clear()
+        for i, (k, child) in enumerate(kept):
+            container._modules[str(i) if renumber else k] = child
         self.on_depth_changed(policy, group, len(kept))
 
     def on_depth_changed(self, policy: nn.Module, group: BlockGroup, depth: int) -> None:
         """Keep depth attributes consistent after removal (by default a ``num_layers`` int on
-        the container's parent, as ``nn.TransformerEncoder``/``Decoder`` have)."""
+        the container's parent, as ``nn.TransformerEncoder``/``Decoder`` have). ``depth`` is the
+        container's new length. Only an instance attribute is updated: config-backed properties
+        (diffusers' ``config.num_layers``) describe the model as built and are left alone."""
         parent = get_submodule(policy, group.container.rpartition(".")[0])
-        if isinstance(getattr(parent, "num_layers", None), int):
+        if isinstance(vars(parent).get("num_layers"), int):
             parent.num_layers = depth
+
+    # ---- (e) analysis and the CLI ----------------------------------------------------------
+    def active_parameters(self, policy: nn.Module) -> int | None:
+        """Parameters one denoiser call reads, when fewer than all (a mixture of experts reads
+        its top-k experts only); ``None`` (the default) means every parameter."""
+        return None
+
+    def presets(self) -> dict[str, Callable[..., Any]]:
+        """Named model factories (``policyprune analyze --model NAME``); none by default."""
+        return {}
+
+
+def _child_key(container: nn.Module, group: BlockGroup, path: str) -> str:
+    # A block removed by the default remove_blocks must be a direct child of the container.
+    prefix = f"{group.container}." if group.container else ""
+    key = path[len(prefix) :] if path.startswith(prefix) else ""
+    if key not in container._modules:
+        raise InvalidValue(
+            f"block {path!r} of group {group.name!r}",
+            f"a direct child of the container {group.container!r} "
+            f"({prefix}<one of {list(container._modules)}>)",
+            repr(path),
+            "override Adapter.remove_blocks for other layouts",
+        )
+    return key
+
+
+def check_uniform_blocks(
+    policy: nn.Module, group: BlockGroup, adapter: Adapter | None = None
+) -> None:
+    """Raise naming the blocks and shapes when the units of ``group`` differ in parameter
+    shapes (a stack whose widths change cannot have a unit bypassed or removed).
+
+    With ``adapter``, the hidden widths of its :meth:`Adapter.mlp_pairs` may differ (the width
+    stage shrinks them per block); their outer widths must still agree.
+
+    >>> stack = nn.ModuleDict({"s": nn.Sequential(nn.Linear(4, 4), nn.Linear(4, 8))})
+    >>> group = BlockGroup("s", "s", (Block("s.0", 0), Block("s.1", 1)))
+    >>> try:
+    ...     check_uniform_blocks(stack, group)
+    ... except ValueError as err:
+    ...     print(err.got)
+    s.0.weight (4, 4) but s.1.weight (8, 4)
+    """
+    signatures = [(b, _unit_signature(policy, b, adapter)) for b in group.blocks]
+    if len(signatures) < 2:
+        return
+    first, ref = signatures[0]
+    for block, sig in signatures[1:]:
+        if sig == ref:
+            continue
+        ours, theirs = next(
+            (x, y) for x, y in itertools.zip_longest(ref, sig) if x != y
+        )
+        hint = (
+            "blocks whose widths change cannot be bypassed or removed; restrict the scheme "
+            "to uniform blocks"
+        )
+        if len(first.paths) == 1:
+            hint += (
+                ", or, when roles alternate with the index (e.g. cross/self attention), "
+                "declare Adapter.pruning_unit"
+            )
+        raise InvalidValue(
+            f"block group {group.name!r}",
+            "units with the same parameter shapes",
+            f"{_show_entry(first, ours)} but {_show_entry(block, theirs)}",
+            hint,
+        )
+
+
+_Entry = tuple[int, str, tuple[int, ...]]  # (member position, parameter name, shape)
+
+
+def _unit_signature(policy: nn.Module, block: Block, adapter: Adapter | None) -> list[_Entry]:
+    sig: list[_Entry] = []
+    for k, member in _members(block):
+        module = get_submodule(policy, member.path)
+        free: set[int] = set()
+        if adapter is not None:
+            for j, (up, down) in enumerate(adapter.mlp_pairs(policy, member)):
+                free |= {id(p) for p in (*up.parameters(), *down.parameters())}
+                sig += [(k, f"<mlp {j} input>", (up.in_features,))]
+                sig += [(k, f"<mlp {j} output>", (down.out_features,))]
+        sig += [(k, n, tuple(p.shape)) for n, p in module.named_parameters() if id(p) not in free]
+    return sig
+
+
+def _show_entry(block: Block, entry: _Entry | None) -> str:
+    if entry is None:
+        return f"{_unit_name(block)} (no more parameters)"
+    k, name, shape = entry
+    return f"{block.paths[k]}.{name} {shape}"
+
+
+def _unit_name(block: Block) -> str:
+    return block.path if len(block.paths) == 1 else "+".join(block.paths)
 
 
 # ---- registry -------------------------------------------------------------------------------
 _REGISTRY: dict[str, Adapter] = {}
+# name -> lookup key: higher priority first; on a tie, entry-point adapters (the bundled ones
+# and plug-ins) before those registered at run time, then registration order. So a user's
+# catch-all subclass registered before the first lookup cannot shadow a bundled family.
+_ORDER: dict[str, tuple[int, int, int]] = {}
+_SEQUENCE = itertools.count()
 _ENTRY_POINTS_LOADED = False
 _LOAD_FAILURES: dict[str, str] = {}
 ENTRY_POINT_GROUP = "policyprune.adapters"
 
 
-def register_adapter(adapter: Adapter | type[Adapter], *, override: bool = False) -> Adapter:
+class NoAdapterMatches(InvalidValue):
+    """No registered adapter (nor the generic fallback) handles a policy.
+
+    ``reasons`` maps every adapter tried to why it refused; the first line of the message
+    already lists them, so a one-line report (the CLI's) keeps them.
+
+    >>> err = NoAdapterMatches("my.Net", {"dpt": "no `input_emb`"})
+    >>> str(err).splitlines()[0]
+    'no adapter matches my.Net (dpt: no `input_emb`)'
+    >>> isinstance(err, ValueError), err.reasons
+    (True, {'dpt': 'no `input_emb`'})
+    """
+
+    def __init__(self, policy_type: str, reasons: Mapping[str, str]) -> None:
+        self.reasons = dict(reasons)
+        summary = "; ".join(f"{name}: {why}" for name, why in self.reasons.items())
+        message = (
+            f"no adapter matches {policy_type} ({summary})\n"
+            "Adapters tried:\n"
+            + "\n".join(f"  - {name}: {why}" for name, why in self.reasons.items())
+            + "\nWrite an Adapter subclass, or a GenericAdapter subclass when the fallback almost "
+            "fits (see docs/adapters.md), and call policyprune.register_adapter(MyAdapter), or "
+            f"declare it in the {ENTRY_POINT_GROUP!r} entry-point group."
+        )
+        super().__init__("policy", "a model some adapter matches", policy_type, message=message)
+
+
+def register_adapter(
+    adapter: Adapter | type[Adapter], *, override: bool = False, priority: int = 0
+) -> Adapter:
     """Register an adapter (class or instance) under its ``name``; returns the instance.
 
-    Third-party packages can also declare one in the ``policyprune.adapters`` entry-point group.
+    :func:`get_adapter` asks adapters by descending ``priority``; on a tie the bundled ones
+    (and plug-ins declared in the ``policyprune.adapters`` entry-point group) come before
+    those registered here, so a catch-all adapter (e.g. a :class:`~policyprune.generic.
+    GenericAdapter` subclass) never shadows a bundled family unless ``priority`` is raised.
 
     >>> class MyAdapter(Adapter):
     ...     name = "my-policy"
     ...     def match(self, policy): return "never"
     >>> _ = register_adapter(MyAdapter, override=True)
-    >>> "my-policy" in available_adapters()
-    True
+    >>> available_adapters()[-1]
+    'my-policy'
+    >>> _ = register_adapter(MyAdapter, override=True, priority=1)
+    >>> available_adapters()[0]
+    'my-policy'
+    >>> unregister_adapter("my-policy")
     """
+    return _register(adapter, override=override, priority=priority, source=1)
+
+
+def _register(
+    adapter: Adapter | type[Adapter], *, override: bool, priority: int, source: int
+) -> Adapter:
     inst = adapter() if isinstance(adapter, type) else adapter
     if not isinstance(inst, Adapter):
-        raise TypeError(f"adapter: expected an Adapter subclass or instance, got {type(inst)!r}")
-    if not inst.name:
-        raise ValueError(f"adapter {type(inst).__name__}: `name` must be a non-empty string")
+        raise InvalidType("adapter", "an Adapter subclass or instance", repr(type(inst)))
+    if not isinstance(inst.name, str) or not inst.name:
+        raise InvalidValue(
+            f"adapter {type(inst).__name__} name", "a non-empty string", repr(inst.name)
+        )
+    check_int("priority", priority)
     if inst.name in _REGISTRY and not override and type(_REGISTRY[inst.name]) is not type(inst):
-        raise ValueError(
-            f"adapter name {inst.name!r} is already registered by "
-            f"{type(_REGISTRY[inst.name]).__name__}; pass override=True to replace it"
+        raise InvalidValue(
+            f"adapter name {inst.name!r}",
+            "a name no other adapter class uses",
+            f"{inst.name!r}, already registered by {type(_REGISTRY[inst.name]).__name__}",
+            "pass override=True to replace it",
         )
     _REGISTRY[inst.name] = inst
+    _ORDER[inst.name] = (-priority, source, next(_SEQUENCE))
     return inst
+
+
+def unregister_adapter(name: str) -> None:
+    """Forget a registered adapter (unknown names are an error).
+
+    >>> unregister_adapter("nope")
+    Traceback (most recent call last):
+    ...
+    policyprune.errors.InvalidValue: adapter name: expected a registered adapter, got 'nope'
+    """
+    if name not in _REGISTRY:
+        raise InvalidValue("adapter name", "a registered adapter", repr(name))
+    del _REGISTRY[name]
+    _ORDER.pop(name, None)
 
 
 def _load_entry_points() -> None:
@@ -294,12 +652,16 @@ def _load_entry_points() -> None:
         return
     _ENTRY_POINTS_LOADED = True
     for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
-        if ep.name in _REGISTRY:
+        if ep.name in _REGISTRY:  # the user registered their own under that name: theirs wins
             continue
         try:
-            register_adapter(ep.load())
+            _register(ep.load(), override=False, priority=0, source=0)
         except Exception as err:  # a broken plug-in must not take the others down
             _LOAD_FAILURES[ep.name] = f"{ep.value}: {type(err).__name__}: {err}"
+
+
+def _lookup_order() -> list[str]:
+    return sorted(_REGISTRY, key=lambda name: _ORDER.get(name, (0, 1, 0)))
 
 
 def available_adapters() -> list[str]:
@@ -309,7 +671,7 @@ def available_adapters() -> list[str]:
     True
     """
     _load_entry_points()
-    return list(_REGISTRY)
+    return _lookup_order()
 
 
 def get_adapter(policy_or_name: nn.Module | str, *, fallback: bool = True) -> Adapter:
@@ -322,28 +684,31 @@ def get_adapter(policy_or_name: nn.Module | str, *, fallback: bool = True) -> Ad
     >>> get_adapter("mdtv").time_kind
     'sigma'
 
-    Adapters are asked in registration order; when none matches, the generic fallback (which
-    finds a container of >= 2 same-class attention blocks) is tried unless ``fallback=False``.
+    Adapters are asked in :func:`available_adapters` order (see :func:`register_adapter`);
+    when none matches, the generic fallback (:class:`~policyprune.generic.GenericAdapter`: a
+    container of >= 2 same-class attention blocks) is tried unless ``fallback=False``. When
+    that fails too, :class:`NoAdapterMatches` lists every adapter's reason.
     """
     _load_entry_points()
     if isinstance(policy_or_name, str):
-        try:
-            return _REGISTRY[policy_or_name]
-        except KeyError:
-            raise ValueError(
-                f"adapter name: expected one of {sorted(_REGISTRY)}, got {policy_or_name!r}"
-            ) from None
+        if policy_or_name not in _REGISTRY:
+            raise InvalidValue(
+                "adapter name", f"one of {sorted(_REGISTRY)}", repr(policy_or_name),
+                "the generic fallback and unregistered adapters have no lookup name: pass the "
+                "adapter instance instead",
+            )
+        return _REGISTRY[policy_or_name]
     if not isinstance(policy_or_name, nn.Module):
-        raise TypeError(
-            f"policy: expected an nn.Module or an adapter name, got {type(policy_or_name)!r}"
+        raise InvalidType(
+            "policy", "an nn.Module or an adapter name", repr(type(policy_or_name))
         )
-    reasons: list[str] = []
-    for name, adapter in _REGISTRY.items():
-        why = adapter.match(policy_or_name)
+    reasons: dict[str, str] = {}
+    for name in _lookup_order():
+        why = _REGISTRY[name].match(policy_or_name)
         if why is None:
-            return adapter
-        reasons.append(f"  - {name}: {why}")
-    reasons += [f"  - {name}: failed to load ({why})" for name, why in _LOAD_FAILURES.items()]
+            return _REGISTRY[name]
+        reasons[name] = why
+    reasons.update({name: f"failed to load ({why})" for name, why in _LOAD_FAILURES.items()})
     if fallback:
         from .generic import GenericAdapter
 
@@ -351,14 +716,9 @@ def get_adapter(policy_or_name: nn.Module | str, *, fallback: bool = True) -> Ad
         why = generic.match(policy_or_name)
         if why is None:
             return generic
-        reasons.append(f"  - generic fallback: {why}")
-    raise ValueError(
-        f"no adapter matches {type(policy_or_name).__module__}.{type(policy_or_name).__name__}.\n"
-        "Adapters tried:\n" + "\n".join(reasons) + "\n"
-        "Write an Adapter subclass (see docs/adapters.md) and call "
-        "policyprune.register_adapter(MyAdapter), or declare it in the "
-        f"{ENTRY_POINT_GROUP!r} entry-point group."
-    )
+        reasons["generic fallback"] = why
+    cls = type(policy_or_name)
+    raise NoAdapterMatches(f"{cls.__module__}.{cls.__name__}", reasons)
 
 
 def check_tensor_entries(cond: Any, wanted: Mapping[str, str], expected: str) -> None:

@@ -72,8 +72,8 @@ def discover_presets(
     errors: list[str] | None = None,
 ) -> dict[str, tuple[str, Callable[..., Any]]]:
     """Preset name -> (adapter name, factory), asking each registered adapter's ``presets()``
-    (an adapter without the method has none; one whose presets fail to load is skipped and
-    its error appended to ``errors``).
+    (``Adapter.presets`` returns none by default; one whose presets fail to load is skipped
+    and its error appended to ``errors``).
 
     >>> "dp-t" in discover_presets()
     True
@@ -82,14 +82,12 @@ def discover_presets(
 
     found: dict[str, tuple[str, Callable[..., Any]]] = {}
     for name in available_adapters():
-        method = getattr(get_adapter(name), "presets", None)
         presets: dict[str, Callable[..., Any]] = {}
-        if callable(method):
-            try:
-                presets = method() or {}
-            except Exception as err:  # noqa: BLE001 - a broken family must not break the rest
-                if errors is not None:
-                    errors.append(f"adapter {name!r} presets failed: {_one_line(err)}")
+        try:
+            presets = get_adapter(name).presets() or {}
+        except Exception as err:  # noqa: BLE001 - a broken family must not break the rest
+            if errors is not None:
+                errors.append(f"adapter {name!r} presets failed: {_one_line(err)}")
         for key, factory in presets.items():
             found.setdefault(key, (name, factory))
     return found

@@ -12,7 +12,13 @@ from torch import nn
 
 import policyprune as pp
 from conftest import tiny_dpt, upstream_case
-from policyprune.adapter import Adapter, split_packed_qkv
+from policyprune.adapter import (
+    Adapter,
+    NoAdapterMatches,
+    register_adapter,
+    split_packed_qkv,
+    unregister_adapter,
+)
 from policyprune.adapters.dpt import DPTAdapter, TransformerForDiffusion
 from policyprune.generic import GenericAdapter
 
@@ -159,9 +165,7 @@ def test_register_custom_adapter_is_tried_first_when_it_matches():
 
             pp.register_adapter(Other)
     finally:
-        from policyprune import adapter as registry
-
-        registry._REGISTRY.pop("test-marked", None)
+        unregister_adapter("test-marked")
 
 
 class MadeUpDiT(nn.Module):
@@ -215,3 +219,80 @@ def test_import_policyprune_is_lean():
         "assert not heavy, heavy"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_adapter_contract_has_a_documented_default_for_everything_generic_code_calls():
+    base = Adapter()
+    m = tiny_dpt(2)
+    assert base.presets() == {} and base.active_parameters(m) is None
+    assert base.pruning_unit(m, DPTAdapter().block_groups(m)[0]) == 1
+    with pytest.raises(NotImplementedError, match="example_inputs="):
+        base.example_inputs(m)
+    documented = Adapter.__doc__
+    for method in ("pruning_unit", "presets", "active_parameters", "denoiser_module"):
+        assert callable(getattr(Adapter, method)) and f"``{method}``" in documented
+
+
+def test_generic_code_calls_adapters_only_through_the_contract():
+    import re
+    from pathlib import Path
+
+    root = Path(pp.__file__).parent
+    pattern = re.compile(r"(getattr|hasattr)\((self\.)?(adapter|ad|get_adapter\([^)]*\))\s*,")
+    found = [
+        f"{path.relative_to(root)}:{n}"
+        for path in sorted(root.rglob("*.py"))
+        for n, line in enumerate(path.read_text().splitlines(), 1)
+        if pattern.search(line)
+    ]
+    assert not found, f"adapter attributes found by getattr/hasattr: {found}"
+
+
+def test_bundled_adapters_win_over_a_catch_all_unless_priority_says_otherwise():
+    class CatchAll(GenericAdapter):
+        name = "test-catch-all"
+
+        def match(self, policy):
+            return None
+
+    m = tiny_dpt(2)
+    register_adapter(CatchAll)
+    try:
+        assert pp.get_adapter(m).name == "dpt"
+        assert pp.available_adapters()[-1] == "test-catch-all"
+        register_adapter(CatchAll, override=True, priority=1)
+        assert pp.get_adapter(m).name == "test-catch-all"
+        assert pp.available_adapters()[0] == "test-catch-all"
+    finally:
+        unregister_adapter("test-catch-all")
+    assert pp.get_adapter(m).name == "dpt"
+
+
+@pytest.mark.slow  # a fresh interpreter: the user's adapter is registered before the bundled load
+def test_catch_all_registered_before_the_first_lookup_does_not_shadow_dpt():
+    code = (
+        "import policyprune as pp\n"
+        "from policyprune.generic import GenericAdapter\n"
+        "from policyprune.adapters.dpt import TransformerForDiffusion\n"
+        "class CatchAll(GenericAdapter):\n"
+        "    name = 'catch-all'\n"
+        "pp.register_adapter(CatchAll)\n"
+        "m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=2,"
+        " n_head=2, n_emb=16, causal_attn=True)\n"
+        "print(pp.get_adapter(m).name)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
+    assert out.stdout.split() == ["dpt"]
+
+
+def test_no_adapter_error_keeps_every_reason_on_its_first_line():
+    class NotAPolicy(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.lin = nn.Linear(3, 3)
+
+    with pytest.raises(NoAdapterMatches) as err:
+        pp.get_adapter(NotAPolicy())
+    first = str(err.value).splitlines()[0]
+    assert "dpt: no `input_emb`" in first and "generic fallback: found no" in first
+    assert set(err.value.reasons) >= {"dpt", "mdtv", "mode", "generic fallback"}

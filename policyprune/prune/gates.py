@@ -342,16 +342,19 @@ class GateSet(nn.Module):
         self.adapter = adapter
         denoiser = adapter.denoiser_module(policy)
         self._handles.append(denoiser.register_forward_pre_hook(self._reset_passes))
+        # The tied blocks of a pruning unit (Adapter.pruning_unit) share their unit's gate.
+        members = {(g.name, b.index): b.paths for g in adapter.block_groups(policy) for b in g.blocks}
         for i, run in enumerate(self.runs):
             for pos, idx in enumerate(run.indices):
                 path = self.block_paths[(run.group, idx)]
                 block = get_submodule(policy, path)
                 self._handles.append(block.register_forward_pre_hook(self._enter_hook(i, pos)))
-                self._handles.append(
-                    block.register_forward_hook(
-                        self._gate_hook(i, pos, adapter, path), with_kwargs=True
+                for member in members.get((run.group, idx), (path,)):
+                    self._handles.append(
+                        get_submodule(policy, member).register_forward_hook(
+                            self._gate_hook(i, pos, adapter, member), with_kwargs=True
+                        )
                     )
-                )
         if check_first_training_call:
             self._arm_call_check(policy)
 

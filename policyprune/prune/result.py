@@ -19,6 +19,7 @@ from typing import Any
 from torch import nn
 
 from ..adapter import Adapter, get_adapter
+from ..errors import check_type
 from .gates import GateSet, get_gates
 
 FORMAT_VERSION = 1
@@ -79,10 +80,28 @@ def _json_scheme(scheme: Any) -> Any:
     return [tuple(int(x) for x in p) for p in scheme]
 
 
-def gate_result(policy: nn.Module, gates: GateSet | None = None) -> PruneResult:
-    """The :class:`PruneResult` the gates currently select (nothing is changed)."""
-    gates = gates or get_gates(policy)
-    adapter = get_adapter(gates.adapter_name)
+def gate_result(
+    policy: nn.Module, gates: GateSet | None = None, *, adapter: Adapter | None = None
+) -> PruneResult:
+    """The :class:`PruneResult` the gates currently select (nothing is changed).
+
+    The block groups come from the adapter the gates were attached with (``gates.adapter``, an
+    instance: unregistered adapters and the generic fallback work too), or from ``adapter``.
+
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> from policyprune.prune import PruneConfig, insert_gates, remove_gates
+    >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=4,
+    ...     n_head=2, n_emb=16, causal_attn=True)
+    >>> gates = insert_gates(m, PruneConfig(scheme="2:4"))
+    >>> gate_result(m).depth(), gate_result(m).adapter
+    ({'decoder': 2}, 'dpt')
+    >>> _ = remove_gates(m)
+    """
+    gates = gates if gates is not None else get_gates(policy)
+    adapter = adapter if adapter is not None else gates.adapter
+    check_type(
+        "adapter", adapter, Adapter, "an Adapter instance (gates.adapter, set by insert_gates)"
+    )
     depth = {g.name: len(g) for g in adapter.block_groups(policy)}
     kept: dict[str, list[int]] = {g: list(range(d)) for g, d in depth.items()}
     pruned_groups = {run.group for run in gates.runs}
@@ -93,7 +112,7 @@ def gate_result(policy: nn.Module, gates: GateSet | None = None) -> PruneResult:
         kept[run.group] += [run.start + i for i, v in enumerate(mask.tolist()) if v > 0.5]
         probs[run.key] = [round(float(x), 6) for x in p]
     return PruneResult(
-        adapter=gates.adapter_name,
+        adapter=adapter.name,
         scheme=_json_scheme(gates.config.scheme),
         kept={g: sorted(k) for g, k in kept.items()},
         original_depth=depth,
