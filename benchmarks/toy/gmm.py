@@ -10,8 +10,10 @@ at ``alpha_bar_99 ~ 2e-7``, where an epsilon teacher's x0 estimate is amplified 
 DDIM steps from timestep 99 are then ill-posed for every solver, which would hide what the
 distillation test wants to see.
 
-Used by ``tests/test_distill_toy.py`` and ``benchmarks/toy/make_gmm_teacher.py``; not part of
-the library.
+Used by ``tests/test_distill_toy.py``, ``tests/test_cd_options.py``,
+``benchmarks/toy/make_gmm_teacher.py`` and ``benchmarks/toy/cd_options.py``; not part of the
+library. :func:`distill_student` / :func:`score_student` are the shared distillation run and its
+metrics (sliced Wasserstein to the teacher's DDPM-100 samples).
 
 Example:
     >>> g = torch.Generator().manual_seed(0)
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -152,3 +155,74 @@ def in_mode(x: Tensor, radius: float = 3 * STD) -> float:
     """Fraction of points within ``radius`` of a mode centre (a blurry sampler scores low)."""
     dist = (x[:, None, :] - MODES[None]).norm(dim=2).min(dim=1).values  # (N,)
     return (dist < radius).float().mean().item()
+
+
+# ---- a distillation run and its score ---------------------------------------------------------
+CONDITIONS = (0.1, 0.5, 0.9)
+
+
+def distill_student(
+    teacher: GMMDenoiser,
+    config: Any,
+    steps: int,
+    lr: float = 2e-3,
+    batch: int = 512,
+    seed: int = 0,
+) -> Any:
+    """Consistency-distil a same-size copy of ``teacher`` for ``steps`` Adam steps (cosine lr,
+    data drawn from the exact policy); returns the :class:`ConsistencyDistiller`."""
+    import copy
+
+    from policyprune.distill import ConsistencyDistiller
+
+    torch.manual_seed(seed)
+    student = copy.deepcopy(teacher).train()
+    d = ConsistencyDistiller(teacher, student, schedule(), GMMAdapter(), config)
+    opt = torch.optim.Adam(student.parameters(), lr=lr)
+    lrs = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    gen = torch.Generator().manual_seed(123 + seed)
+    for _ in range(steps):
+        c = torch.rand(batch, 1, generator=gen)  # (B, 1)
+        loss = d.loss({"action": sample_actions(c, gen), "cond": {"c": c}})
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        lrs.step()
+        d.update_target()
+    return d
+
+
+@torch.no_grad()
+def teacher_reference(teacher: GMMDenoiser, n: int = 2000, seed: int = 7) -> dict[float, Tensor]:
+    """The teacher's DDPM-100 samples (n, 2) per condition of :data:`CONDITIONS`."""
+    from policyprune.sampling import DDPMSampler
+
+    sampler = DDPMSampler(teacher, GMMAdapter(), schedule(), 100)
+    out = {}
+    for cv in CONDITIONS:
+        g = torch.Generator().manual_seed(seed)
+        out[cv] = sampler.sample({"c": torch.full((n, 1), cv)}, generator=g)
+    return out
+
+
+@torch.no_grad()
+def score_samplers(
+    samplers: dict[str, Any], reference: dict[float, Tensor], seed: int = 11
+) -> dict[str, float]:
+    """Mean sliced Wasserstein (over :data:`CONDITIONS`) of each sampler to ``reference``."""
+    out = {}
+    for name, sampler in samplers.items():
+        sw = []
+        for cv, ref in reference.items():
+            g = torch.Generator().manual_seed(seed)
+            x = sampler.sample({"c": torch.full((ref.shape[0], 1), cv)}, generator=g)
+            sw.append(sliced_wasserstein(x, ref))
+        out[name] = sum(sw) / len(sw)
+    return out
+
+
+def score_student(
+    d: Any, reference: dict[float, Tensor], nfes: tuple[int, ...] = (1, 2, 4)
+) -> dict[str, float]:
+    """``{"cm1": sw, "cm2": sw, ...}``: the EMA target's consistency samplers vs ``reference``."""
+    return score_samplers({f"cm{k}": d.sampler(k) for k in nfes}, reference)
