@@ -795,6 +795,11 @@ class GCDenoiser(nn.Module):
     prefixed ``inner_model.``. (Upstream's default ``sigma_data`` is 1.0; MDT-V configs use 0.5,
     the default here.)
 
+    Same name and EDM math as :class:`policyprune.adapters.mode.model.GCDenoiser` (upstream
+    calls both ``GCDenoiser``); this one also splits a call into :meth:`encode` (the goal /
+    state encoder, once per action chunk) and :meth:`denoise_encoded` (the decoder, every
+    step), and its forward takes ``uncond=`` for the classifier-free path. MoDE's has neither.
+
     >>> class Echo(nn.Module):
     ...     def forward(self, state, action, goal, sigma):
     ...         return action

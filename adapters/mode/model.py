@@ -665,6 +665,10 @@ class GCDenoiser(nn.Module):
 
     Note: upstream's default ``sigma_data`` is 1.0; MoDE's config (and this default) uses 0.5.
 
+    Same name and EDM math as :class:`policyprune.adapters.mdtv.model.GCDenoiser` (upstream
+    calls both ``GCDenoiser``), but one plain forward: no encode / decode split and no
+    ``uncond`` path; extra keyword arguments go to the inner model unchanged.
+
     >>> GCDenoiser(nn.Identity()).get_scalings(torch.tensor([0.5]))[0]
     tensor([0.5000])
     """
