@@ -414,6 +414,20 @@ def test_export_of_upstream_dispatch_says_how_to_convert():
     torch.testing.assert_close(program.module()(*args), want, rtol=0, atol=1e-5)
 
 
+@pytest.mark.slow
+def test_pp_export_of_upstream_mode_names_the_conversion(tmp_path):
+    from policyprune.bench.spec import build_sampler
+    from policyprune.deploy import export
+
+    up = standin()
+    with pytest.raises(RuntimeError, match=r"convert first with `policy = policyprune\.adapters"):
+        export(build_sampler(up, MoDEAdapter(), "consistency", 1), tmp_path / "a.onnx")
+    assert not (tmp_path / "a.onnx").exists()
+    sampler = build_sampler(to_reference(up), MoDEAdapter(), "consistency", 1)
+    result = export(sampler, tmp_path / "b.onnx", parity_draws=1)
+    assert result.parity.passed and result.parity.max_abs_err <= 1e-4
+
+
 # ---- item 10: DP-T encoder-only horizon -----------------------------------------------------------
 def test_dpt_encoder_only_horizon_and_example_inputs():
     from policyprune.adapters.dpt import DPTAdapter, TransformerForDiffusion

@@ -350,12 +350,12 @@ class MoDEAdapter(Adapter):
             return policy(*args)  # (B, A, a)
         except Exception as err:
             # Upstream's expert dispatch (`if mask.any(): out[mask] += ...`) cannot be traced.
+            # Advice first: exporters keep only the first ~300 characters of the root cause.
+            first = str(err).splitlines()[0][:80] if str(err) else ""
             raise ExportUnsupported(
-                f"{type(policy.inner_model).__name__} could not be traced for export "
-                f"({type(err).__name__}: {str(err).splitlines()[0][:200] if str(err) else ''}). "
-                "Upstream MoDE dispatches experts with data-dependent control flow; convert it "
-                "first: `policy = policyprune.adapters.mode.to_reference(policy)` (same weights, "
-                "checked output-equal) and export that"
+                "convert first with `policy = policyprune.adapters.mode.to_reference(policy)` "
+                f"(same weights): {type(policy.inner_model).__name__}'s data-dependent expert "
+                f"dispatch cannot be traced ({type(err).__name__}: {first})"
             ) from None
 
     # ---- shapes read off the module, so upstream instances work too ------------------------
