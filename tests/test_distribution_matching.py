@@ -417,3 +417,35 @@ def test_one_step_generator_moves_toward_the_teachers_ddpm_samples():
     finally:
         torch.set_num_threads(threads)
     assert after <= 0.7 * before, (before, after)
+
+
+def test_fit_checkpoint_resume_matches_an_uninterrupted_run(tmp_path):
+    """Through the shared layer: policyprune.train.fit + policyprune.checkpoint directories."""
+    from policyprune.train import fit
+
+    cfg = DistributionMatchingConfig(fake_steps=2, seed=2)
+    batches = [_batch(16, seed=200 + i) for i in range(3)]
+
+    def run(steps, **kw):
+        d = _make(cfg, perturb_fake=False)
+        opt = torch.optim.Adam(d.param_groups(1e-3, 1e-3), betas=(0.0, 0.999))
+        params = [p for g in opt.param_groups for p in g["params"]]
+        fit(params, d.loss, batches, opt, steps, state={"distiller": d}, progress=False, **kw)
+        return d
+
+    whole = run(6)
+    run(6, checkpoint=tmp_path / "ckpt", stop=lambda done: done == 3)
+    resumed = run(6, resume=tmp_path / "ckpt")
+    assert resumed.draws == whole.draws == 6
+    for a, b in zip(
+        whole.state_dict()["generator"].values(), resumed.state_dict()["generator"].values()
+    ):
+        assert torch.equal(a, b)
+    for a, b in zip(whole.state_dict()["fake"].values(), resumed.state_dict()["fake"].values()):
+        assert torch.equal(a, b)
+    # save/load on their own: a fresh distiller picks up the counters and both networks
+    whole.save(tmp_path / "own")
+    other = _make(cfg, perturb_fake=False)
+    other.load(tmp_path / "own")
+    assert other.draws == 6
+    assert all(torch.equal(a, b) for a, b in zip(other.fake.parameters(), whole.fake.parameters()))

@@ -53,6 +53,10 @@ Example:
     >>> loss.backward(); opt.step()
     >>> d.sampler().sample({"cond": torch.randn(3, 2, 4)}).shape
     torch.Size([3, 8, 2])
+    >>> import tempfile
+    >>> path = tempfile.mkdtemp() + "/dmd"
+    >>> d.save(path, opt); d.load(path, opt); d.draws
+    1
 """
 
 from __future__ import annotations
@@ -61,6 +65,7 @@ import contextlib
 import copy
 import dataclasses
 import math
+import os
 import warnings
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
@@ -70,6 +75,7 @@ import torch
 from torch import Tensor, nn
 
 from ..adapter import Adapter, Conditioning, check_denoiser_output, get_adapter
+from ..checkpoint import load_state, save_state
 from ..errors import (
     InvalidType,
     InvalidValue,
@@ -294,7 +300,13 @@ class GeneratorSampler(Sampler):
         schedule: the teacher's schedule.
         positions: the generator's positions, largest first (1 or 2 of them).
 
-    >>> # GeneratorSampler(generator, adapter, DiscreteSchedule.make(100), [100]).sample(cond)
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> from policyprune import get_adapter
+    >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=1,
+    ...     n_head=2, n_emb=16, causal_attn=True).eval()
+    >>> s = GeneratorSampler(m, get_adapter(m), DiscreteSchedule.make(100), [100, 50])
+    >>> s.step_noise_shape(3), s.sample({"cond": torch.zeros(3, 2, 4)}).shape
+    ((1, 3, 8, 2), torch.Size([3, 8, 2]))
     """
 
     def __init__(
@@ -305,7 +317,12 @@ class GeneratorSampler(Sampler):
         positions: tuple[int, ...] | list[int],
     ) -> None:
         _check_schedule(schedule)
+        check_type("positions", positions, (tuple, list), "a list of positions, largest first")
         positions = tuple(positions)
+        for i, p in enumerate(positions):
+            check_int(f"positions[{i}]", p, low=1, high=schedule.num_steps)
+        if not positions or any(b >= a for a, b in zip(positions, positions[1:])):
+            raise InvalidValue("positions", "strictly decreasing positions", repr(positions))
         self.needs_step_noise = len(positions) > 1
         super().__init__(policy, adapter, schedule, len(positions))
         self.positions = positions
@@ -328,8 +345,8 @@ class GeneratorSampler(Sampler):
         step_noise: Tensor | None,
         straight_through: bool = False,
     ) -> Tensor:
-        """The generator's output (B, *A) from scaled-by-nothing ``noise`` and prepared cond;
-        ``straight_through``: clip with an identity gradient (training)."""
+        """The generator's output (B, *A) from unit-variance ``noise`` (scaled here) and the
+        prepared cond; ``straight_through``: clip with an identity gradient (training)."""
         x = noise * self._init_scale  # (B, *A)
         last = len(self._steps) - 1
         for i, (t, xa, xb, a, b) in enumerate(self._steps):
@@ -371,12 +388,13 @@ class DistributionMatchingDistiller:
     Batches are ``{"action": x0 (B, *action_shape), "cond": {...}}``; the actions are used only
     by ``anchor="data"`` (and for the batch size and device).
 
-    Example (the user's loop):
-        >>> # d = DistributionMatchingDistiller(teacher, student, schedule)
-        >>> # opt = torch.optim.Adam(d.param_groups(1e-5, 1e-4), betas=(0.0, 0.999))
-        >>> # for batch in loader:
-        >>> #     opt.zero_grad(set_to_none=True); d.loss(batch).backward(); opt.step()
-        >>> # actions = d.sampler().sample(cond)
+    The user's loop (runnable example in the module docstring)::
+
+        d = DistributionMatchingDistiller(teacher, student, schedule)
+        opt = torch.optim.Adam(d.param_groups(1e-5, 1e-4), betas=(0.0, 0.999))
+        for batch in loader:
+            opt.zero_grad(set_to_none=True); d.loss(batch).backward(); opt.step()
+        d.save("runs/dmd", opt); actions = d.sampler().sample(cond)
     """
 
     def __init__(
@@ -461,8 +479,6 @@ class DistributionMatchingDistiller:
     def param_groups(self, lr_generator: float, lr_fake: float) -> list[dict[str, Any]]:
         """Optimizer groups ``[generator, fake]`` with their learning rates (OneDP: Adam,
         ``betas=(0, 0.999)``, a generator lr several times smaller than the fake's).
-
-        >>> # torch.optim.Adam(d.param_groups(1e-5, 1e-4), betas=(0.0, 0.999))
         """
         check_real("lr_generator", lr_generator, low=0, low_open=True)
         check_real("lr_fake", lr_fake, low=0, low_open=True)
@@ -480,10 +496,7 @@ class DistributionMatchingDistiller:
         return self.draws % k == k - 1
 
     def sampler(self, nfe: int | None = None) -> GeneratorSampler:
-        """The generator as an exportable :class:`GeneratorSampler` (``nfe``: the config's).
-
-        >>> # d.sampler().sample({"cond": cond})
-        """
+        """The generator as an exportable :class:`GeneratorSampler` (``nfe``: the config's)."""
         if nfe is not None and nfe != self.config.nfe:
             raise InvalidValue(
                 "nfe",
@@ -561,8 +574,6 @@ class DistributionMatchingDistiller:
     ) -> Tensor:
         """The generator's sample (B, *A) from unscaled ``noise``, with gradients (training
         form: straight-through clip).
-
-        >>> # x = d.generate({"c": c}, torch.randn(8, 2))
         """
         prepared = self.adapter.prepare_condition(self.generator, cond)
         return self._gen_sampler.chain(noise, prepared, step_noise, straight_through=True)
@@ -707,6 +718,23 @@ class DistributionMatchingDistiller:
         self.generator.load_state_dict(state["generator"])
         self.fake.load_state_dict(state["fake"])
         self.draws = int(draws)  # type: ignore[arg-type]
+
+    def save(self, path: str | os.PathLike, optimizer: torch.optim.Optimizer | None = None) -> None:
+        """Write generator, fake network, counters, config (and optionally the optimizer state)
+        to the checkpoint directory ``path`` (:func:`policyprune.checkpoint.save_state`: atomic,
+        no pickle). The global random states are not saved (:func:`policyprune.train.fit` does)."""
+        objects: dict[str, Any] = {"distiller": self}
+        if optimizer is not None:
+            objects["optimizer"] = optimizer
+        save_state(path, objects, rng=False)
+
+    def load(self, path: str | os.PathLike, optimizer: torch.optim.Optimizer | None = None) -> None:
+        """Restore :meth:`save`'s directory, or the distiller in a :func:`~policyprune.train.fit`
+        checkpoint saved with ``state={"distiller": d}`` (and the optimizer state, when given)."""
+        objects: dict[str, Any] = {"distiller": self}
+        if optimizer is not None:
+            objects["optimizer"] = optimizer
+        load_state(path, objects, rng=False, strict=False)
 
 
 def _check_batch(batch: Any) -> tuple[Tensor, Conditioning]:
