@@ -39,6 +39,9 @@ from typing import Any
 import torch
 from torch import nn
 
+from policyprune.atomic import update_lock
+from policyprune.errors import check_real
+
 from .compress import (
     Budget,
     consistency_sampler,
@@ -487,12 +490,18 @@ class Sweep:
 
 def record_invocation(path: Path, entry: dict[str, Any]) -> dict[str, Any]:
     """Add or update ``entry`` (matched on ``pid`` + ``started_at``) in the provenance file at
-    ``path``, re-read just before the atomic write; returns the file's new content."""
-    prov = json.loads(path.read_text()) if path.is_file() else {"invocations": []}
-    key = (entry.get("pid"), entry["started_at"])
-    runs = [r for r in prov["invocations"] if (r.get("pid"), r.get("started_at")) != key]
-    prov["invocations"] = sorted([*runs, dict(entry)], key=lambda r: r["started_at"])
-    write_json(path, prov)
+    ``path``; returns the file's new content.
+
+    Read, update and atomic write happen under one ``flock``
+    (:func:`policyprune.atomic.update_lock`), so parallel sweep workers recording at the same
+    time lose none of each other's entries.
+    """
+    with update_lock(path):
+        prov = json.loads(path.read_text()) if path.is_file() else {"invocations": []}
+        key = (entry.get("pid"), entry["started_at"])
+        runs = [r for r in prov["invocations"] if (r.get("pid"), r.get("started_at")) != key]
+        prov["invocations"] = sorted([*runs, dict(entry)], key=lambda r: r["started_at"])
+        write_json(path, prov)
     return prov
 
 
@@ -544,6 +553,22 @@ def _now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
 
+def _budget(text: str) -> float:
+    """``--budget``: a finite factor > 0 (argparse's ``float`` takes ``nan`` and ``inf``).
+
+    >>> _budget("0.5")
+    0.5
+    >>> _budget("nan")
+    Traceback (most recent call last):
+    ...
+    argparse.ArgumentTypeError: expected a finite factor > 0, got nan
+    """
+    try:
+        return float(check_real("--budget", float(text), low=0, low_open=True))  # type: ignore
+    except (ValueError, TypeError):
+        raise argparse.ArgumentTypeError(f"expected a finite factor > 0, got {text}") from None
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description="Push-T compression sweep (LightDP Table 2)")
     p.add_argument(
@@ -553,7 +578,9 @@ def main(argv: list[str] | None = None) -> None:
         help="run folder (default benchmarks/pusht/runs/full, or runs/smoke)",
     )
     p.add_argument("--smoke", action="store_true", help="tiny model / steps / 2 states")
-    p.add_argument("--budget", type=float, default=1.0, help="scale the per-cell training steps")
+    p.add_argument(
+        "--budget", type=_budget, default=1.0, help="scale the per-cell training steps (> 0)"
+    )
     p.add_argument("--teacher-minutes", type=float, default=None)
     p.add_argument("--states", type=int, default=None, help="eval states (default 50; smoke 2)")
     p.add_argument("--seeds", type=int, nargs="+", default=None)

@@ -123,6 +123,36 @@ def _coreml(
     return dataclasses.replace(spec, path=str(path)), parity, note
 
 
+def check_not_gated(sampler: nn.Module) -> None:
+    """Refuse a sampler whose policy still carries prune gates: gates only mask blocks, so the
+    graph would hold every block at full depth (3.4x the finalized size on DP-T), silently.
+
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> from policyprune import PruneConfig, insert_gates
+    >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=4,
+    ...     n_head=2, n_emb=16, causal_attn=True)
+    >>> _ = insert_gates(m, PruneConfig(scheme="1:2"))
+    >>> check_not_gated(m)
+    Traceback (most recent call last):
+    ...
+    policyprune.errors.InvalidValue: sampler: expected a finalized (physically pruned) policy, got a policy with prune gates attached (an export would keep every block); call policyprune.finalize(policy) and export the pruned copy, or policyprune.remove_gates(policy) to export the unpruned model
+    """
+    from ..prune.gates import GateSet
+
+    modules = list(sampler.modules())
+    policy = getattr(sampler, "policy", None)
+    if isinstance(policy, nn.Module):
+        modules += list(policy.modules())
+    if any(isinstance(m, GateSet) for m in modules):
+        raise InvalidValue(
+            "sampler",
+            "a finalized (physically pruned) policy",
+            "a policy with prune gates attached (an export would keep every block)",
+            "call policyprune.finalize(policy) and export the pruned copy, or "
+            "policyprune.remove_gates(policy) to export the unpruned model",
+        )
+
+
 def export(
     sampler: nn.Module,
     path: str | os.PathLike,
@@ -148,8 +178,8 @@ def export(
 
     Args:
         sampler: a :mod:`policyprune.sampling` sampler (its policy in any mode; traced in eval).
-        path: ``.onnx`` file or ``.mlpackage`` directory; its directory must exist. Written
-            atomically: no half-written file on failure.
+        path: ``.onnx`` file or ``.mlpackage`` directory; missing parent directories are
+            created. Written atomically: no half-written file on failure.
         format: ``"onnx"`` (dynamic batch axis, ONNX Runtime parity on batches 1 and 3) or
             ``"coreml"`` (mlprogram at fixed ``batch``; parity only on macOS).
         cond: example conditioning (keys, static values, per-sample shapes); default:
@@ -167,6 +197,8 @@ def export(
     if batch < 1:
         raise ValueError(f"batch: expected an integer >= 1, got {batch}")
     out = check_output_path(path, "export path")
+    if isinstance(sampler, nn.Module):  # other objects get check_sampler's error below
+        check_not_gated(sampler)
     precision = precision or ("fp32" if format == "onnx" else "fp16")
     if format == "onnx" and precision != "fp32":
         raise ValueError(f"precision: ONNX export is fp32 only, got {precision!r}")
@@ -203,4 +235,4 @@ def export(
     return ExportResult(out, format, spec, parity, graph.nfe, time.perf_counter() - start, note)
 
 
-__all__ = ["FORMATS", "SUFFIX", "ExportResult", "export"]
+__all__ = ["FORMATS", "SUFFIX", "ExportResult", "check_not_gated", "export"]

@@ -222,8 +222,16 @@ def check_same_io(adapter: Adapter, teacher: nn.Module, student: nn.Module) -> N
     with torch.random.fork_rng(devices=cuda), torch.no_grad():
         try:
             inputs = adapter.example_inputs(teacher, 1)
-        except NotImplementedError:  # an adapter without example inputs: checked at first loss
-            return
+            shapes = adapter.action_shape(teacher), adapter.action_shape(student)
+        except (NotImplementedError, InvalidValue):
+            return  # an adapter that cannot build example inputs: shapes meet at the first loss
+        if tuple(shapes[0]) != tuple(shapes[1]):  # the student's sampler would draw these
+            raise InvalidValue(
+                "student",
+                f"the teacher's action shape {tuple(shapes[0])}",
+                str(tuple(shapes[1])),
+                hint,
+            )
         with _eval_mode(teacher), _eval_mode(student):
             t_out = adapter.denoise(teacher, inputs.sample, inputs.t, inputs.cond)
             try:

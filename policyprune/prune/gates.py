@@ -40,7 +40,15 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..adapter import Adapter, BlockGroup, DenoiserInputs, get_adapter, get_submodule
-from ..errors import InvalidValue, check_type
+from ..errors import (
+    InvalidType,
+    InvalidValue,
+    ValidationError,
+    check_choice,
+    check_int,
+    check_real,
+    check_type,
+)
 from ..inputs import check_example_inputs
 from .scheme import NMGroup, SchemeLike, parse_runs, plan_scheme
 from .scoring import METHODS, normalize_scores, score_blocks
@@ -65,7 +73,11 @@ class PruneConfig:
     >>> PruneConfig(scheme="5:4")
     Traceback (most recent call last):
     ...
-    ValueError: scheme '5:4': N must be <= M, got N=5, M=4
+    policyprune.errors.InvalidValue: scheme '5:4': N must be <= M, got N=5, M=4
+    >>> PruneConfig(tau=(float("inf"), 0.1))
+    Traceback (most recent call last):
+    ...
+    policyprune.errors.InvalidValue: tau: expected (start, end) of finite floats > 0, got (inf, 0.1)
     """
 
     scheme: SchemeLike = "2:4"
@@ -78,21 +90,46 @@ class PruneConfig:
     score_kwargs: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        specs = self.scheme.values() if isinstance(self.scheme, Mapping) else [self.scheme]
-        for spec in specs:
-            parse_runs(spec)
-        if self.score_method not in METHODS:
-            raise ValueError(
-                f"score_method: expected one of {list(METHODS)}, got {self.score_method!r}"
-            )
+        scheme = self.scheme
+        check_type("scheme", scheme, (str, list, tuple, Mapping), "a scheme like '2:8'")
+        specs = scheme.items() if isinstance(scheme, Mapping) else [(None, scheme)]
+        for group, spec in specs:
+            name = "scheme" if group is None else f"scheme[{group!r}]"
+            if group is not None:
+                check_type("scheme", group, str, "block group names (str) as keys")
+            if isinstance(spec, (list, tuple)):
+                for pair in spec:
+                    if isinstance(pair, (list, tuple)) and len(pair) == 2:
+                        check_int(f"{name} N", pair[0], low=1)
+                        check_int(f"{name} M", pair[1], low=1)
+            try:
+                parse_runs(spec)
+            except ValidationError:
+                raise
+            except ValueError as err:
+                raise InvalidValue(name, "an N:M scheme", repr(spec), message=str(err)) from None
+            except TypeError as err:
+                raise InvalidType(name, "an N:M scheme", repr(spec), message=str(err)) from None
+        if self.groups is not None:
+            check_type("groups", self.groups, (list, tuple), "a list of block group names")
+            for g in self.groups:
+                check_type("groups", g, str, "block group names (str)")
+        check_choice("score_method", self.score_method, METHODS)
         for name in ("tau", "scaling"):
-            pair = getattr(self, name)
-            if len(pair) != 2 or not all(isinstance(v, (int, float)) and v > 0 for v in pair):
-                raise ValueError(f"{name}: expected (start, end) with both > 0, got {pair!r}")
-        if self.gate_lr_mult <= 0:
-            raise ValueError(f"gate_lr_mult: expected > 0, got {self.gate_lr_mult}")
-        if self.anneal not in ("linear", "cosine"):
-            raise ValueError(f"anneal: expected 'linear' or 'cosine', got {self.anneal!r}")
+            pair, expected = getattr(self, name), "(start, end) of finite floats > 0"
+            check_type(name, pair, (list, tuple), expected)
+            if len(pair) != 2:
+                raise InvalidValue(name, expected, repr(pair))
+            for v in pair:
+                try:
+                    check_real(name, v, low=0, low_open=True)
+                except InvalidType:
+                    raise InvalidType(name, expected, repr(pair)) from None
+                except InvalidValue:
+                    raise InvalidValue(name, expected, repr(pair)) from None
+        check_real("gate_lr_mult", self.gate_lr_mult, low=0, low_open=True)
+        check_choice("anneal", self.anneal, ("linear", "cosine"))
+        check_type("score_kwargs", self.score_kwargs, Mapping, "a dict of keyword arguments")
 
 
 def _interp(start: float, end: float, progress: float, kind: str) -> float:

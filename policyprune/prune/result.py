@@ -12,6 +12,7 @@ Example:
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -19,20 +20,55 @@ from typing import Any
 from torch import nn
 
 from ..adapter import Adapter, get_adapter
-from ..errors import check_type
+from ..errors import InvalidValue, check_int, check_real, check_type, is_real
 from .gates import GateSet, get_gates
 
-FORMAT_VERSION = 1
+#: prune.json format: 1 = the fields below; 2 = plus ``digest`` (the weights' sha256, written by
+#: :func:`~policyprune.prune.save_pruned`). A result without a digest is written as version 1,
+#: byte-compatible with the previous loader.
+FORMAT_VERSION = 2
+_FIELDS = ("adapter", "scheme", "kept", "original_depth", "probabilities", "scores", "selection")
+
+
+def _check_kept(kept: Any, original_depth: Any) -> tuple[dict[str, list[int]], dict[str, int]]:
+    check_type("kept", kept, Mapping, "a dict {block group: [kept block indices]}")
+    check_type("original_depth", original_depth, Mapping, "a dict {block group: depth}")
+    depth: dict[str, int] = {}
+    for g, d in original_depth.items():
+        check_type("original_depth", g, str, "block group names (str)")
+        depth[g] = check_int(f"original_depth[{g!r}]", d, low=1)  # type: ignore[assignment]
+    out: dict[str, list[int]] = {}
+    for g, idx in kept.items():
+        check_type("kept", g, str, "block group names (str)")
+        check_type(f"kept[{g!r}]", idx, (list, tuple), "a list of block indices")
+        indices = [check_int(f"kept[{g!r}]", i, low=0) for i in idx]
+        high = depth.get(g)
+        if not indices or len(set(indices)) != len(indices):
+            raise InvalidValue(f"kept[{g!r}]", "distinct block indices, at least one", list(idx))
+        if high is not None and max(indices) >= high:  # type: ignore[type-var]
+            raise InvalidValue(
+                f"kept[{g!r}]", f"indices in [0, {high}) (original_depth)", list(idx)
+            )
+        out[g] = [int(i) for i in indices]  # type: ignore[arg-type]
+    return out, depth
 
 
 @dataclass(frozen=True)
 class PruneResult:
     """What was kept. ``kept`` maps a block group to its kept block indices (original numbering).
 
+    ``digest`` (``"sha256:<hex>"`` of the saved ``model.safetensors``) is set by
+    :func:`~policyprune.prune.save_pruned` and checked by ``load_pruned``; it and ``version``
+    are not compared by ``==`` (the same pruning, saved or not, is the same result).
+
     >>> r = PruneResult(adapter="dpt", scheme="1:2", kept={"decoder": [1, 2]},
     ...                 original_depth={"decoder": 4})
     >>> PruneResult.from_json(r.to_json()) == r
     True
+    >>> PruneResult(adapter="dpt", scheme="1:2", kept={"decoder": "12"}, original_depth={})
+    Traceback (most recent call last):
+    ...
+    policyprune.errors.InvalidType: kept['decoder']: expected a list of block indices, got str '12'
     """
 
     adapter: str
@@ -42,31 +78,83 @@ class PruneResult:
     probabilities: dict[str, list[float]] = field(default_factory=dict)
     scores: dict[str, float] = field(default_factory=dict)
     selection: str = "learned-gates"
-    version: int = FORMAT_VERSION
+    version: int = field(default=FORMAT_VERSION, compare=False)
+    digest: str | None = field(default=None, compare=False)
+
+    def __post_init__(self) -> None:
+        check_type("adapter", self.adapter, str, "an adapter name (str)")
+        check_type("selection", self.selection, str, "a selection name (str)")
+        kept, depth = _check_kept(self.kept, self.original_depth)
+        check_type("probabilities", self.probabilities, Mapping, "a dict {run: [probability]}")
+        for k, ps in self.probabilities.items():
+            check_type(f"probabilities[{k!r}]", ps, (list, tuple), "a list of probabilities")
+            for p in ps:
+                if not is_real(p) or not 0 <= p <= 1:
+                    raise InvalidValue(
+                        f"probabilities[{k!r}]",
+                        "finite probabilities in [0, 1]",
+                        list(ps),
+                        "the gates diverged: check the learning rates and the loss",
+                    )
+        check_type("scores", self.scores, Mapping, "a dict {block path: score}")
+        for k, v in self.scores.items():
+            check_real(f"scores[{k!r}]", v)
+        check_int("version", self.version, low=1, high=FORMAT_VERSION)
+        if self.digest is not None and not (
+            isinstance(self.digest, str) and re.fullmatch(r"sha256:[0-9a-f]{64}", self.digest)
+        ):
+            raise InvalidValue("digest", "None or 'sha256:<64 hex digits>'", repr(self.digest))
+        # Normalised (tuples -> lists, numpy ints -> int) so == and the JSON are stable.
+        object.__setattr__(self, "kept", kept)
+        object.__setattr__(self, "original_depth", depth)
 
     def depth(self) -> dict[str, int]:
         """Depth of each block group after pruning."""
         return {g: len(k) for g, k in self.kept.items()}
 
     def to_json(self) -> str:
-        """Stable JSON (sorted keys, fixed indentation)."""
-        return json.dumps(asdict(self), sort_keys=True, indent=2)
+        """Stable JSON (sorted keys, fixed indentation); version 1 unless it has a digest."""
+        data = asdict(self)
+        if self.digest is None:
+            del data["digest"]
+        data["version"] = 2 if self.digest is not None else 1
+        return json.dumps(data, sort_keys=True, indent=2)
 
     @classmethod
     def from_json(cls, text: str) -> PruneResult:
-        """Parse :meth:`to_json` output, checking the fields."""
-        data = json.loads(text)
-        if not isinstance(data, dict) or data.get("version") != FORMAT_VERSION:
-            raise ValueError(
-                f"prune result: expected a JSON object with version {FORMAT_VERSION}, "
-                f"got version {data.get('version') if isinstance(data, dict) else type(data)}"
+        """Parse :meth:`to_json` output (format version 1 or 2), checking every field.
+
+        >>> PruneResult.from_json('{"version": 3}')
+        Traceback (most recent call last):
+        ...
+        policyprune.errors.InvalidValue: prune result: expected a JSON object with version 1 or 2, got version 3
+        """
+        expected = "a JSON object with version 1 or 2"
+        try:
+            data = json.loads(text)
+        except ValueError as err:  # JSONDecodeError, or bytes that are not UTF-8
+            raise InvalidValue("prune result", expected, f"text that is not JSON ({err})") from None
+        if not isinstance(data, dict):
+            raise InvalidValue("prune result", expected, f"JSON {type(data).__name__}")
+        version = data.get("version")
+        if version not in (1, 2) or isinstance(version, bool):
+            raise InvalidValue("prune result", expected, f"version {version!r}")
+        allowed = set(_FIELDS) | {"version"} | ({"digest"} if version == 2 else set())
+        unknown = sorted(set(data) - allowed)
+        missing = sorted({"adapter", "scheme", "kept", "original_depth"} - set(data))
+        if unknown or missing:
+            raise InvalidValue(
+                "prune result",
+                f"the fields of version {version}",
+                f"unknown {unknown}, missing {missing}",
             )
         scheme = data["scheme"]
         if isinstance(scheme, list):  # JSON turned (N, M) tuples into lists
-            scheme = [tuple(p) for p in scheme]
+            scheme = [tuple(p) if isinstance(p, list) else p for p in scheme]
         elif isinstance(scheme, dict):
             scheme = {
-                k: [tuple(p) for p in v] if isinstance(v, list) else v for k, v in scheme.items()
+                k: [tuple(p) if isinstance(p, list) else p for p in v] if isinstance(v, list) else v
+                for k, v in scheme.items()
             }
         data["scheme"] = scheme
         return cls(**data)

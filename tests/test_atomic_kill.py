@@ -1,0 +1,117 @@
+"""SIGKILL during alternating saves of two pruned models into one directory (issue #17 item 1).
+
+A server process imports torch once and builds both models; for every round it forks a worker
+that saves A, B, A, B, ... (odd rounds B first) into the same directory until the test SIGKILLs it at a random
+moment. After each kill: ``load_pruned`` returns exactly A or exactly B (weights and ``kept``
+together, never mixed), and after the next save nothing but the directory is left beside it.
+
+``POLICYPRUNE_KILLS`` sets the number of kills (default 30; the issue's 100 with
+``POLICYPRUNE_KILLS=100``).
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+import policyprune as pp
+from conftest import tiny_dpt
+
+KILLS = int(os.environ.get("POLICYPRUNE_KILLS", "30"))
+TESTS = Path(__file__).resolve().parent
+
+SERVER = r"""
+import os, sys
+os.environ["OMP_NUM_THREADS"] = "1"
+sys.path.insert(0, sys.argv[2])
+import torch
+torch.set_num_threads(1)
+import policyprune as pp
+from conftest import tiny_dpt
+
+def model(seed, keep):
+    m = tiny_dpt(4, seed=seed)
+    r = pp.PruneResult(adapter="dpt", scheme="1:2", kept={"decoder": keep},
+                       original_depth={"decoder": 4})
+    return pp.apply_prune(m, r), r
+
+pair = [model(1, [0, 2]), model(2, [1, 3])]
+target = sys.argv[1]
+print("ready", flush=True)
+for line in sys.stdin:
+    pid = os.fork()
+    if pid == 0:  # the worker: save A, B, A, ... (or B, A, ...) until killed
+        i = int(line)
+        while True:
+            pp.save_pruned(*pair[i % 2], target)
+            i += 1
+    print(pid, flush=True)
+    os.waitpid(pid, 0)  # reap it once the test has killed it
+    print("reaped", flush=True)
+"""
+
+
+def expected(seed: int, keep: list[int]) -> tuple[dict[str, torch.Tensor], dict]:
+    m = tiny_dpt(4, seed=seed)
+    r = pp.PruneResult(
+        adapter="dpt", scheme="1:2", kept={"decoder": keep}, original_depth={"decoder": 4}
+    )
+    return pp.apply_prune(m, r).state_dict(), r.kept
+
+
+@pytest.mark.slow
+def test_random_sigkills_leave_old_or_new_never_mixed(tmp_path):
+    target = tmp_path / "pruned"
+    saves = [expected(1, [0, 2]), expected(2, [1, 3])]
+    server = subprocess.Popen(
+        [sys.executable, "-c", SERVER, str(target), str(TESTS)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    rng = random.Random(0)
+    seen, interrupted = [0, 0], 0
+    try:
+        assert server.stdout.readline().strip() == "ready"
+        for kill in range(KILLS):
+            server.stdin.write(f"{kill % 2}\n")  # which of the two it saves first
+            server.stdin.flush()
+            worker = int(server.stdout.readline())
+            # wait for the first save, then kill at a random point of the following ones
+            while not target.exists() and kill == 0:
+                time.sleep(0.01)
+            time.sleep(rng.uniform(0.0, 0.6))  # a save takes ~0.1-0.2 s here
+            os.kill(worker, signal.SIGKILL)
+            assert server.stdout.readline().strip() == "reaped"
+            interrupted += any(p.name != "pruned" for p in tmp_path.iterdir())
+
+            loaded, result = pp.load_pruned(tiny_dpt(4, seed=99), target)
+            state = loaded.state_dict()
+            which = [
+                i
+                for i, (want, kept) in enumerate(saves)
+                if result.kept == kept and all(torch.equal(state[k], v) for k, v in want.items())
+            ]
+            assert len(which) == 1, f"kill {kill}: the directory holds neither save completely"
+            seen[which[0]] += 1
+            # the next save leaves nothing behind (the load above already removed the leftovers)
+            model, res = pp.load_pruned(tiny_dpt(4, seed=99), target)
+            pp.save_pruned(model, res, target)
+            assert sorted(p.name for p in tmp_path.iterdir()) == ["pruned"], f"kill {kill}"
+            assert sorted(p.name for p in target.iterdir()) == ["model.safetensors", "prune.json"]
+    finally:
+        server.stdin.close()
+        server.kill()
+        server.wait()
+    print(f"{KILLS} kills: A {seen[0]}, B {seen[1]}, {interrupted} during a save")  # with -s
+    assert sum(seen) == KILLS
+    assert min(seen) > 0, f"all kills found the same save ({seen}): the kills were not random"
+    assert interrupted > KILLS // 3, f"only {interrupted} kills hit a save in progress"
