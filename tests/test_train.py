@@ -279,3 +279,50 @@ def test_deprecated_clip_names_warn_and_lr_is_validated():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         pp.prune_and_finetune(tiny_dpt(2), loss, batches, cfg, prune_steps=1, progress=False)
+
+
+@pytest.mark.slow  # ~3 s of CPU
+def test_prune_and_finetune_crash_while_finetuning_resumes_bit_identically(tmp_path):
+    import test_resume_kill as kill
+
+    import policyprune as pp
+
+    def run(ckpt, crash_at=None):
+        policy = kill._policy()  # dropout 0.1
+        torch.manual_seed(1)
+        base, calls = kill._eps_loss(0.0), {"n": 0}
+
+        def loss(model, batch):
+            calls["n"] += 1
+            if calls["n"] == crash_at:
+                raise KeyboardInterrupt
+            return base(model, batch)
+
+        result = pp.prune_and_finetune(
+            policy,
+            loss,
+            kill._loader(),  # 8 shuffled batches, re-iterated
+            pp.PruneConfig(scheme="2:4"),
+            prune_steps=4,
+            finetune_steps=5,
+            checkpoint=ckpt,
+            checkpoint_every=2,
+            resume=True,
+            progress=False,
+        )
+        return result, policy
+
+    full, policy_full = run(tmp_path / "a")
+    with pytest.raises(KeyboardInterrupt):
+        run(tmp_path / "b", crash_at=4 + 4)  # fine-tune step 4; its checkpoint is at step 2
+    extra = json.loads((tmp_path / "b/state.json").read_text())["extra"]
+    assert extra["prune_and_finetune"]["phase"] == "finetune" and extra["fit"]["step"] == 2
+    resumed, policy_res = run(tmp_path / "b")
+    assert resumed.result.kept == full.result.kept
+    assert (resumed.prune_losses, resumed.finetune_losses) == (
+        full.prune_losses,
+        full.finetune_losses,
+    )
+    for a, b in ((full.model, resumed.model), (policy_full, policy_res)):
+        for (name, p), q in zip(a.state_dict().items(), b.state_dict().values()):
+            assert torch.equal(p, q), name
