@@ -95,7 +95,8 @@ class Sampler(nn.Module):
     def step_noise_shape(self, batch: int) -> tuple[int, ...]:
         """``(nfe - 1, batch, *action_shape)``; ``(0, batch, ...)`` when no step noise is used.
 
-        >>> # DDIMSampler(...).step_noise_shape(2) == (0, 2, 8, 2)
+        For example ``(0, 2, 8, 2)`` for a deterministic DDIM sampler of a policy whose
+        actions are (8, 2), at batch 2 (see :class:`DDIMSampler` for one that uses noise).
         """
         k = self.nfe - 1 if self.needs_step_noise else 0
         return (k, batch, *self.action_shape)
@@ -187,7 +188,16 @@ class ConsistencySampler(Sampler):
         parameterization: ``"sample"`` (``F`` read as x0) or ``"epsilon"`` (``F`` read as
             epsilon, x0 derived with the schedule's clipping), as ``DistillConfig``.
 
-    >>> # sampler = distiller.sampler(nfe=4); actions = sampler.sample(cond)
+    A distiller builds one on its EMA target (``distiller.sampler(nfe=4)``); built directly:
+
+    >>> from policyprune import get_adapter
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> from policyprune.sampling.schedules import DiscreteSchedule
+    >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=1,
+    ...     n_head=2, n_emb=16, causal_attn=True).eval()
+    >>> s = ConsistencySampler(m, get_adapter(m), DiscreteSchedule.make(100), nfe=4)
+    >>> s.positions, s.sample({"cond": torch.zeros(3, 2, 4)}).shape
+    ([100, 80, 50, 30], torch.Size([3, 8, 2]))
     """
 
     needs_step_noise = True
@@ -327,7 +337,14 @@ class DDIMSampler(_ODESampler):
     With ``nfe = num_train_timesteps`` it visits every timestep; the ``trailing`` spacing
     (timesteps 99, 74, 49, 24 for ``nfe = 4`` of 100) starts at the noisiest one.
 
-    >>> # DDIMSampler(policy, adapter, DiscreteSchedule.make(100), nfe=10, eta=0.5)
+    >>> from policyprune import get_adapter
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> from policyprune.sampling.schedules import DiscreteSchedule
+    >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=1,
+    ...     n_head=2, n_emb=16, causal_attn=True).eval()
+    >>> s = DDIMSampler(m, get_adapter(m), DiscreteSchedule.make(100), nfe=10, eta=0.5)
+    >>> s.step_noise_shape(3)  # eta > 0: fresh noise for the 9 steps before the last
+    (9, 3, 8, 2)
     """
 
     def __init__(
@@ -389,7 +406,14 @@ class DPMSolverSampler(_ODESampler):
     Its first step is DDIM's; every later step reuses the previous x0 estimate (2nd order, one
     network call per step). ``clipped_eps`` as :class:`DDIMSampler` (DDPM teachers only).
 
-    >>> # DPMSolverSampler(policy, adapter, DiscreteSchedule.make(100), nfe=10)
+    >>> from policyprune import get_adapter
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> from policyprune.sampling.schedules import DiscreteSchedule
+    >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=1,
+    ...     n_head=2, n_emb=16, causal_attn=True).eval()
+    >>> s = DPMSolverSampler(m, get_adapter(m), DiscreteSchedule.make(100), nfe=10)
+    >>> s.network_calls, s.sample({"cond": torch.zeros(3, 2, 4)}).shape
+    (10, torch.Size([3, 8, 2]))
     """
 
     def __init__(
@@ -414,7 +438,14 @@ class EDMSampler(_ODESampler):
 
     ``solver="heun"`` makes 2 network calls per step except the last (``network_calls``).
 
-    >>> # EDMSampler(policy, adapter, EDMSchedule.exponential(10), nfe=10, solver="euler")
+    >>> from policyprune import get_adapter
+    >>> from policyprune.adapters.mode.model import GCDenoiser, MoDeDiT
+    >>> from policyprune.adapters.mode.presets import SMALL
+    >>> from policyprune.sampling.schedules import EDMSchedule
+    >>> m = GCDenoiser(MoDeDiT(**SMALL), sigma_data=0.5).eval()  # an EDM (sigma) denoiser
+    >>> [EDMSampler(m, get_adapter(m), EDMSchedule.exponential(10), nfe=10, solver=name)
+    ...  .network_calls for name in ("euler", "heun")]
+    [10, 19]
     """
 
     def __init__(
@@ -442,7 +473,14 @@ class DDPMSampler(Sampler):
     """Ancestral DDPM sampling (diffusers' ``DDPMScheduler``, ``fixed_small`` variance) over
     ``nfe`` evenly spread timesteps; uses ``step_noise`` for the ``nfe - 1`` noisy steps.
 
-    >>> # DDPMSampler(policy, adapter, DiscreteSchedule.make(100), nfe=100)
+    >>> from policyprune import get_adapter
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> from policyprune.sampling.schedules import DiscreteSchedule
+    >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=1,
+    ...     n_head=2, n_emb=16, causal_attn=True).eval()
+    >>> s = DDPMSampler(m, get_adapter(m), DiscreteSchedule.make(100), nfe=100)
+    >>> s.step_noise_shape(1)  # fresh noise for every step but the last
+    (99, 1, 8, 2)
     """
 
     needs_step_noise = True
