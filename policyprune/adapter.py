@@ -401,18 +401,13 @@ class Adapter:
 
     # ---- (d) physical removal ------------------------------------------------------------
     def remove_blocks(self, policy: nn.Module, group: BlockGroup, keep: list[int]) -> None:
-        """Keep only the units ``keep`` (indices into ``group.blocks``) of the group's container.
+        """Keep only the units ``keep`` (indices into ``group.blocks``); every module path of a
+        dropped unit is removed from the list that holds it.
 
-        Children of the container that are not in the group (a group covering part of a list)
-        stay where they are; the order of what remains is unchanged.
+        Children of a list that are not in the group (a group covering part of a list) stay
+        where they are, and the order of what remains is unchanged. A unit's members may sit in
+        different lists (layer i of two towers walked in lock step).
         """
-        container = get_submodule(policy, group.container)
-        if not isinstance(container, (nn.ModuleList, nn.Sequential)):
-            raise InvalidType(
-                f"container of block group {group.name!r} ({group.container})",
-                "nn.ModuleList or nn.Sequential", type(container).__name__,
-                "override Adapter.remove_blocks for other containers",
-            )
         if (
             not isinstance(keep, (list, tuple))
             or not keep
@@ -423,20 +418,15 @@ class Adapter:
                 f"keep for group {group.name!r}",
                 f"distinct indices in [0, {len(group)}), at least one", keep,
             )
-        dropped = {
-            _child_key(container, group, path)
-            for i, block in enumerate(group.blocks)
-            if i not in keep
-            for path in block.paths
-        }
-        # In place, so the container keeps its class and attributes and the root module itself
-        # can be the container; a ModuleList's (or an unnamed Sequential's) keys are renumbered.
-        kept = [(k, child) for k, child in container._modules.items() if k not in dropped]
-        renumber = all(k.isdigit() for k, _ in kept)
-        container._modules.clear()
-        for i, (k, child) in enumerate(kept):
-            container._modules[str(i) if renumber else k] = child
-        self.on_depth_changed(policy, group, len(kept))
+        dropped: dict[str, set[str]] = {}  # list path -> keys of its children to drop
+        for i, block in enumerate(group.blocks):
+            if i not in keep:
+                for path in block.paths:
+                    parent, _, key = path.rpartition(".")
+                    dropped.setdefault(parent, set()).add(key)
+        for parent, keys in dropped.items():
+            _drop_children(policy, parent, keys, group)
+        self.on_depth_changed(policy, group, len(get_submodule(policy, group.container)))
 
     def on_depth_changed(self, policy: nn.Module, group: BlockGroup, depth: int) -> None:
         """Keep depth attributes consistent after removal (by default a ``num_layers`` int on
@@ -458,19 +448,28 @@ class Adapter:
         return {}
 
 
-def _child_key(container: nn.Module, group: BlockGroup, path: str) -> str:
-    # A block removed by the default remove_blocks must be a direct child of the container.
-    prefix = f"{group.container}." if group.container else ""
-    key = path[len(prefix) :] if path.startswith(prefix) else ""
-    if key not in container._modules:
-        raise InvalidValue(
-            f"block {path!r} of group {group.name!r}",
-            f"a direct child of the container {group.container!r} "
-            f"({prefix}<one of {list(container._modules)}>)",
-            repr(path),
+def _drop_children(policy: nn.Module, path: str, keys: set[str], group: BlockGroup) -> None:
+    # In place, so the list keeps its class and attributes and the root module itself can be
+    # the list; a ModuleList's (or an unnamed Sequential's) keys are renumbered.
+    container = get_submodule(policy, path)
+    if not isinstance(container, (nn.ModuleList, nn.Sequential)):
+        raise InvalidType(
+            f"parent {path or '<root>'!r} of blocks in group {group.name!r}",
+            "nn.ModuleList or nn.Sequential", type(container).__name__,
             "override Adapter.remove_blocks for other layouts",
         )
-    return key
+    missing = sorted(keys - set(container._modules))
+    if missing:
+        raise InvalidValue(
+            f"blocks of group {group.name!r}",
+            f"children of {path or '<root>'!r} (keys {list(container._modules)})",
+            repr(missing),
+        )
+    kept = [(k, child) for k, child in container._modules.items() if k not in keys]
+    renumber = all(k.isdigit() for k, _ in kept)
+    container._modules.clear()
+    for i, (k, child) in enumerate(kept):
+        container._modules[str(i) if renumber else k] = child
 
 
 def check_uniform_blocks(
@@ -479,8 +478,9 @@ def check_uniform_blocks(
     """Raise naming the blocks and shapes when the units of ``group`` differ in parameter
     shapes (a stack whose widths change cannot have a unit bypassed or removed).
 
-    With ``adapter``, the hidden widths of its :meth:`Adapter.mlp_pairs` may differ (the width
-    stage shrinks them per block); their outer widths must still agree.
+    Parameters of the same name are compared across the units (for a unit of tied blocks,
+    member by member). With ``adapter``, the hidden widths of its :meth:`Adapter.mlp_pairs`
+    may differ (the width stage shrinks them per block); their outer widths must agree.
 
     >>> stack = nn.ModuleDict({"s": nn.Sequential(nn.Linear(4, 4), nn.Linear(4, 8))})
     >>> group = BlockGroup("s", "s", (Block("s.0", 0), Block("s.1", 1)))
@@ -488,57 +488,55 @@ def check_uniform_blocks(
     ...     check_uniform_blocks(stack, group)
     ... except ValueError as err:
     ...     print(err.got)
-    s.0.weight (4, 4) but s.1.weight (8, 4)
+    parameter 'weight' shaped s.0 [4, 4], s.1 [8, 4]
     """
-    signatures = [(b, _unit_signature(policy, b, adapter)) for b in group.blocks]
-    if len(signatures) < 2:
-        return
-    first, ref = signatures[0]
-    for block, sig in signatures[1:]:
-        if sig == ref:
+    shapes: dict[str, dict[str, list[int]]] = {}  # parameter -> unit -> shape
+    for block in group.blocks:
+        for name, shape in _unit_signature(policy, block, adapter):
+            shapes.setdefault(name, {})[_unit_name(block)] = shape
+    for name, by_unit in shapes.items():
+        if len(by_unit) == len(group) and len({tuple(v) for v in by_unit.values()}) == 1:
             continue
-        ours, theirs = next(
-            (x, y) for x, y in itertools.zip_longest(ref, sig) if x != y
+        listing = ", ".join(
+            f"{unit} {by_unit[unit] if unit in by_unit else '(none)'}"
+            for unit in map(_unit_name, group.blocks)
         )
         hint = (
-            "blocks whose widths change cannot be bypassed or removed; restrict the scheme "
-            "to uniform blocks"
+            "gate only the blocks of one width (PruneConfig(groups=...)) or write an adapter "
+            "whose block_groups split the stack where the width changes"
         )
-        if len(first.paths) == 1:
+        if group.unit == 1:
             hint += (
-                ", or, when roles alternate with the index (e.g. cross/self attention), "
-                "declare Adapter.pruning_unit"
+                "; when roles alternate with the index (e.g. cross/self attention), declare "
+                "Adapter.pruning_unit"
             )
         raise InvalidValue(
             f"block group {group.name!r}",
-            "units with the same parameter shapes",
-            f"{_show_entry(first, ours)} but {_show_entry(block, theirs)}",
+            "blocks of one width (a gated block is bypassed by returning its input, so each "
+            "block must map the residual stream to itself)",
+            f"parameter {name!r} shaped {listing}",
             hint,
         )
 
 
-_Entry = tuple[int, str, tuple[int, ...]]  # (member position, parameter name, shape)
-
-
-def _unit_signature(policy: nn.Module, block: Block, adapter: Adapter | None) -> list[_Entry]:
-    sig: list[_Entry] = []
+def _unit_signature(
+    policy: nn.Module, block: Block, adapter: Adapter | None
+) -> list[tuple[str, list[int]]]:
+    # (parameter name, shape) of every member; a unit's names carry the member's position.
+    sig: list[tuple[str, list[int]]] = []
     for k, member in _members(block):
+        own = "" if len(block.paths) == 1 else f"[member {k}] "
         module = get_submodule(policy, member.path)
         free: set[int] = set()
         if adapter is not None:
             for j, (up, down) in enumerate(adapter.mlp_pairs(policy, member)):
                 free |= {id(p) for p in (*up.parameters(), *down.parameters())}
-                sig += [(k, f"<mlp {j} input>", (up.in_features,))]
-                sig += [(k, f"<mlp {j} output>", (down.out_features,))]
-        sig += [(k, n, tuple(p.shape)) for n, p in module.named_parameters() if id(p) not in free]
+                sig += [(f"{own}<mlp {j} input width>", [up.in_features])]
+                sig += [(f"{own}<mlp {j} output width>", [down.out_features])]
+        sig += [
+            (f"{own}{n}", list(p.shape)) for n, p in module.named_parameters() if id(p) not in free
+        ]
     return sig
-
-
-def _show_entry(block: Block, entry: _Entry | None) -> str:
-    if entry is None:
-        return f"{_unit_name(block)} (no more parameters)"
-    k, name, shape = entry
-    return f"{block.paths[k]}.{name} {shape}"
 
 
 def _unit_name(block: Block) -> str:

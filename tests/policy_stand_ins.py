@@ -290,3 +290,44 @@ class CachingWrapper(nn.Module):
         sigma = torch.rand(sample.shape[0]) + 0.1
         noised = sample + torch.randn_like(sample) * sigma[:, None, None]
         return (self.inner_model(noised, sigma, obs) - sample).pow(2).mean()
+
+
+class ExpertLayer(nn.Module):
+    """An action-expert layer that attends to the matching VLM layer's output (pi0's layout)."""
+
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.attn = nn.MultiheadAttention(dim, 2, batch_first=True)
+        self.ff = nn.Sequential(nn.Linear(dim, 2 * dim), nn.GELU(), nn.Linear(2 * dim, dim))
+
+    def forward(self, x, vlm):
+        x = x + self.attn(x, vlm, vlm, need_weights=False)[0]
+        return x + self.ff(x)
+
+
+class TwoTowers(nn.Module):
+    """A VLM tower and an action expert walked in lock step: expert layer i reads VLM layer i,
+    so layer i of both towers is one pruning unit across two containers."""
+
+    def __init__(self, depth: int = 4, dim: int = 16, action: int = 3, obs: int = 5) -> None:
+        super().__init__()
+        self.obs_tokens = nn.Linear(obs, 4 * dim)
+        self.inp = nn.Linear(action, dim)
+        self.t_emb = nn.Linear(1, dim)
+        self.dim = dim
+        self.vlm = nn.Module()
+        self.vlm.layers = nn.ModuleList(
+            nn.TransformerEncoderLayer(dim, 2, 2 * dim, dropout=0.0, batch_first=True)
+            for _ in range(depth)
+        )
+        self.expert = nn.Module()
+        self.expert.layers = nn.ModuleList(ExpertLayer(dim) for _ in range(depth))
+        self.out = nn.Linear(dim, action)
+
+    def forward(self, sample, t, obs):
+        v = self.obs_tokens(obs).unflatten(-1, (4, self.dim))
+        x = self.inp(sample) + self.t_emb(t.float()[:, None] / 100)[:, None]
+        for vlm_layer, expert_layer in zip(self.vlm.layers, self.expert.layers):
+            v = vlm_layer(v)
+            x = expert_layer(x, v)
+        return self.out(x)

@@ -8,11 +8,18 @@ import warnings
 
 import pytest
 import torch
-from policy_stand_ins import CachingWrapper, HeadReadsBlock0, InlineDiT, ParityDiT, example
+from policy_stand_ins import (
+    CachingWrapper,
+    HeadReadsBlock0,
+    InlineDiT,
+    ParityDiT,
+    TwoTowers,
+    example,
+)
 
 import policyprune as pp
 from conftest import tiny_dpt
-from policyprune.adapter import Adapter
+from policyprune.adapter import Adapter, Block, BlockGroup
 from policyprune.errors import InvalidValue
 from policyprune.generic import GenericAdapter
 from policyprune.prune.surgery import CutMismatch
@@ -220,9 +227,7 @@ def test_units_with_other_context_width_need_the_unit_and_score_both_members():
     model = ParityDiT(depth=4, context_dim=8)  # cross-attention blocks have other k/v shapes
     with pytest.raises(InvalidValue, match="pruning_unit") as err:
         GenericAdapter().block_groups(model)
-    assert "blocks.0.attn.to_k.weight (16, 8) but blocks.1.attn.to_k.weight (16, 16)" in str(
-        err.value
-    )
+    assert "'attn.to_k.weight' shaped blocks.0 [16, 8], blocks.1 [16, 16]" in str(err.value)
     same_shapes = ParityDiT(depth=4, context_dim=16)
     single = pp.score_blocks(same_shapes, GenericAdapter())
     pairs = pp.score_blocks(same_shapes, PairsAdapter())
@@ -254,3 +259,43 @@ def test_finalize_rejects_bad_arguments():
         pp.finalize(model, adapter="generic")
     assert isinstance(model.prune_gates, pp.GateSet)
     assert isinstance(Adapter().pruning_unit(model, None), int)
+
+
+class TiedTowersAdapter(GenericAdapter):
+    """Layer i of the VLM and of the expert is one unit (members in two containers)."""
+
+    name = "test-tied-towers"
+
+    def block_groups(self, policy):
+        n = len(policy.vlm.layers)
+        blocks = tuple(
+            Block(f"vlm.layers.{i}", i, (f"vlm.layers.{i}", f"expert.layers.{i}"))
+            for i in range(n)
+        )
+        return [BlockGroup("layers", "vlm.layers", blocks)]
+
+
+def test_units_across_two_containers_prune_both_towers_alike():
+    torch.manual_seed(0)
+    inp = example()
+    untied = TwoTowers()
+    gates = pp.insert_gates(untied, pp.PruneConfig(scheme="1:2", groups=["expert.layers"]),
+                            example_inputs=inp)
+    _drop_block_0(gates)  # expert layer 0 cut alone: the towers fall out of step
+    with pytest.raises(CutMismatch):
+        pp.finalize(untied)
+
+    model = TwoTowers()
+    adapter = TiedTowersAdapter()
+    gates = pp.insert_gates(model, pp.PruneConfig(scheme="1:2"), adapter, example_inputs=inp)
+    _drop_block_0(gates)
+    gated = _denoise(adapter, model, inp)
+    pruned, result = pp.finalize(model)
+    kept = result.kept["layers"]
+    assert kept[0] == 1 and len(pruned.vlm.layers) == len(pruned.expert.layers) == 2
+    for i, k in enumerate(kept):
+        assert torch.equal(pruned.expert.layers[i].ff[0].weight, model.expert.layers[k].ff[0].weight)
+        assert torch.equal(
+            pruned.vlm.layers[i].linear1.weight, model.vlm.layers[k].linear1.weight
+        )
+    torch.testing.assert_close(_denoise(adapter, pruned, inp), gated, rtol=0, atol=1e-6)

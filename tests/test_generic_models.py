@@ -128,7 +128,11 @@ def test_mixed_widths_are_refused_naming_blocks_and_shapes():
     with pytest.raises(InvalidValue) as err:
         pp.insert_gates(model, pp.PruneConfig(scheme="1:2"), example_inputs=example())
     msg = str(err.value)
-    assert "blocks.0.up.weight (16, 16) but blocks.1.up.weight (32, 16)" in msg
+    assert "block group 'blocks': expected blocks of one width" in msg
+    assert (
+        "parameter 'attn.in_proj_weight' shaped blocks.0 [48, 16], blocks.1 [48, 16], "
+        "blocks.2 [96, 32], blocks.3 [96, 32]" in msg
+    )
     assert not hasattr(model, "prune_gates")
 
 
