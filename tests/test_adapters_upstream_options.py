@@ -350,7 +350,7 @@ def test_data_dependent_routing_gets_uniform_expert_weights(name):
     assert not torch.allclose(adapter.selection_frequency(plain), torch.full((2, 4), 0.5))
 
 
-# ---- item 9: conversion for export ----------------------------------------------------------------
+# ---- item 9: conversion for export ---------------------------------------------------------------
 @pytest.mark.parametrize("name", ["default", "shared_expert"])
 def test_to_reference_same_weights_same_outputs(name):
     options = OPTIONS.get(name, {})
@@ -428,7 +428,7 @@ def test_pp_export_of_upstream_mode_names_the_conversion(tmp_path):
     assert result.parity.passed and result.parity.max_abs_err <= 1e-4
 
 
-# ---- item 10: DP-T encoder-only horizon -----------------------------------------------------------
+# ---- item 10: DP-T encoder-only horizon ----------------------------------------------------------
 def test_dpt_encoder_only_horizon_and_example_inputs():
     from policyprune.adapters.dpt import DPTAdapter, TransformerForDiffusion
 

@@ -117,9 +117,13 @@ def workspace_cfg(**policy_overrides):
 
 
 def policy_state(model: TransformerForDiffusion, seed: int) -> OrderedDict:
-    """A low-dim policy's state_dict: ``model.*`` then ``normalizer.params_dict.*``."""
+    """A low-dim policy's state_dict in upstream's order: the policy's empty
+    ``_dummy_variable`` (ModuleAttrMixin), ``model.*``, ``mask_generator._dummy_variable``,
+    ``normalizer.params_dict.*``."""
     g = torch.Generator().manual_seed(seed)
-    state = OrderedDict((f"model.{k}", v.clone()) for k, v in model.state_dict().items())
+    state = OrderedDict([("_dummy_variable", torch.empty(0))])
+    state.update((f"model.{k}", v.clone()) for k, v in model.state_dict().items())
+    state["mask_generator._dummy_variable"] = torch.empty(0)
     for field, dim in (("obs", OBS_DIM), ("action", ACTION_DIM)):
         p = f"normalizer.params_dict.{field}."
         state[p + "scale"] = torch.rand(dim, generator=g) + 0.5
@@ -251,7 +255,7 @@ def test_optimizer_state_is_read_as_plain_data(ckpt):
     assert all(isinstance(s["exp_avg"], torch.Tensor) for s in sd["state"].values())
 
 
-# ---- never run code -------------------------------------------------------------------------------
+# ---- never run code ------------------------------------------------------------------------------
 def test_a_malicious_pickles_entry_is_never_run(tmp_path):
     marker = tmp_path / "pwned"
     evil = dill.dumps(Payload(marker))
@@ -281,7 +285,7 @@ def test_other_globals_are_refused_by_name(tmp_path):
         read_workspace(path)
 
 
-# ---- bad input ------------------------------------------------------------------------------------
+# ---- bad input -----------------------------------------------------------------------------------
 def test_a_unet_checkpoint_is_refused_clearly(tmp_path):
     cfg = workspace_cfg(
         _target_="diffusion_policy.policy.diffusion_unet_lowdim_policy.DiffusionUnetLowdimPolicy",
@@ -327,6 +331,18 @@ def test_image_policies_are_refused_with_the_reason(tmp_path):
     path = tmp_path / "img.ckpt"
     torch.save({"cfg": cfg, "state_dicts": {}, "pickles": {}}, path, pickle_module=dill)
     with pytest.raises(ValueError, match="observation encoders are not supported"):
+        load_checkpoint(path)
+
+
+def test_unread_state_keys_are_refused(tmp_path):
+    path = tmp_path / "enc.ckpt"
+    cfg = workspace_cfg()
+    model, ema = build_models(cfg)
+    state = policy_state(ema, 2)
+    state["obs_encoder.backbone.weight"] = torch.zeros(3)  # a key nothing consumes
+    state["mask_generator._dummy_variable"] = torch.zeros(2)  # not the empty placeholder
+    torch.save({"cfg": cfg, "state_dicts": {"ema_model": state}, "pickles": {}}, path)  # no dill
+    with pytest.raises(ValueError, match="mask_generator._dummy_variable.*obs_encoder.backbone"):
         load_checkpoint(path)
 
 

@@ -15,7 +15,8 @@ unpickler that resolves ONLY these globals:
 * omegaconf ``DictConfig`` / ``ListConfig`` / ``ContainerMetadata`` / ``Metadata`` and the leaf
   nodes (``AnyNode``, ``StringNode``, ...): stand-ins record their state, which is turned into
   plain ``dict`` / ``list`` / values (omegaconf is not imported, nothing is resolved);
-* ``typing.Any``; ``dill._dill._load_type`` for a few builtin type names.
+* ``typing.Any``; a few builtin types (``dict``, ``list``, ``str``, ...), by name or through
+  ``dill._dill._load_type``.
 
 Anything else raises :class:`UnsafeCheckpoint` naming the global. ``pickles`` entries (nested
 dill pickles: ``global_step``, ``epoch``, ``_output_dir``) are dropped unread; their names are
@@ -219,6 +220,10 @@ class _RestrictedUnpickler(pickle.Unpickler):
         qualname = f"{module}.{name}"
         if qualname in _ALLOWED:
             return _ALLOWED[qualname]
+        if module in ("builtins", "__builtin__") and name in _DILL_TYPES:
+            return _DILL_TYPES[name]  # a plain pickle names the config's types directly
+        if module == "__builtin__" and name in ("long", "unicode"):
+            return int if name == "long" else str  # protocol 2's Python 2 spellings
         if module == "torch" and name in _STORAGE_DTYPES:
             return ("storage type", name)  # a marker; persistent_load reads its dtype
         raise UnsafeCheckpoint(
@@ -435,6 +440,7 @@ _SCHEDULER_FIELDS = {
     "set_alpha_to_one",
 }
 _SCHEDULERS = ("DDPMScheduler", "DDIMScheduler")
+_PLACEHOLDERS = ("_dummy_variable", "mask_generator._dummy_variable")
 
 
 def _short(target: Any) -> str:
@@ -579,9 +585,10 @@ def load_checkpoint(path: str | os.PathLike, ema: bool = True) -> DiffusionPolic
     state = state_dicts[which]
     weights = {k[len("model.") :]: v for k, v in state.items() if k.startswith("model.")}
     normalizer, used = _normalizer(state)
-    left = [
-        k for k in state if not k.startswith("model.") and k not in used
-    ]  # e.g. an obs encoder's keys: every key must be consumed
+    # Upstream's ModuleAttrMixin gives the policy and its mask generator an empty
+    # `_dummy_variable` parameter (a device probe); nothing else may be left unread.
+    used |= {k for k in _PLACEHOLDERS if k in state and state[k].numel() == 0}
+    left = [k for k in state if not k.startswith("model.") and k not in used]
     if left:
         raise InvalidValue(
             f"state_dicts['{which}']", "only model.* and normalizer.* keys", f"also {left[:5]}"
