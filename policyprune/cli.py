@@ -6,7 +6,9 @@ Each subcommand is one ``add_<name>(subparsers)`` function that registers its op
 
 Models are presets -- discovered by asking every registered adapter for ``presets()``, so no
 family is named here -- or ``--model package.module:factory`` (the factory returns an
-``nn.Module``, ``(nn.Module, adapter_name)`` or a :class:`~policyprune.bench.PolicySpec`).
+``nn.Module``, ``(nn.Module, adapter_name)``, ``(nn.Module, DenoiserInputs)`` or a
+:class:`~policyprune.bench.PolicySpec`; the current directory is importable), or a directory
+written by ``save_pruned`` together with ``--model`` building its unpruned architecture.
 
 Example:
     >>> # policyprune analyze                       # dp-t, torch + onnxruntime + coreml
@@ -19,9 +21,13 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
+
+from .errors import ValidationError
 
 DEFAULT_MODEL = "dp-t"
 EXIT_USAGE = 2
@@ -96,6 +102,9 @@ def discover_presets(
 def load_factory(target: str) -> Any:
     """Call ``package.module:factory`` and return what it returns.
 
+    The current directory is put on the import path first (as ``python -m`` does), so a
+    ``mymodel.py`` next to where the command runs imports as ``mymodel:factory``.
+
     >>> load_factory("nope")
     Traceback (most recent call last):
     ...
@@ -104,6 +113,11 @@ def load_factory(target: str) -> Any:
     mod_name, sep, attr = target.partition(":")
     if not sep or not mod_name or not attr:
         raise CLIError(f"--model: expected 'package.module:factory', got {target!r}")
+    cwd = os.getcwd()
+    if cwd not in sys.path:
+        # The console script's sys.path[0] is its own bin/ directory, not the user's.
+        sys.path.insert(0, cwd)
+        importlib.invalidate_caches()
     try:
         module = importlib.import_module(mod_name)
     except Exception as err:  # noqa: BLE001 - any import failure is bad input here
@@ -123,32 +137,143 @@ def load_factory(target: str) -> Any:
         ) from None
 
 
+FACTORY_RETURNS = (
+    "an nn.Module, (nn.Module, adapter name), (nn.Module, policyprune.DenoiserInputs) or a "
+    "PolicySpec"
+)
+
+
+def _flat(err: BaseException) -> str:
+    # Every line of a message joined into one: the adapters' reasons must survive one-line output.
+    return " ".join(ln.strip() for ln in str(err).strip().splitlines() if ln.strip())
+
+
+def _unpack_factory(made: Any, factory: str) -> tuple[Any, Any, Any]:
+    """``(module or PolicySpec, adapter name or None, example inputs or None)``."""
+    from torch import nn
+
+    from .adapter import Adapter, DenoiserInputs
+    from .bench.spec import PolicySpec
+
+    adapter = inputs = None
+    if isinstance(made, tuple) and len(made) == 2 and isinstance(made[0], nn.Module):
+        made, extra = made
+        if isinstance(extra, (str, Adapter)):
+            adapter = extra
+        elif isinstance(extra, DenoiserInputs):
+            inputs = extra
+        else:
+            raise CLIError(
+                f"--model {factory}: the factory returned (module, {type(extra).__name__}); "
+                f"expected {FACTORY_RETURNS}"
+            )
+    if not isinstance(made, (nn.Module, PolicySpec)):
+        raise CLIError(
+            f"--model {factory}: the factory returned {type(made).__name__}; expected "
+            f"{FACTORY_RETURNS}"
+        )
+    return made, adapter, inputs
+
+
+def _spec_of(module: Any, adapter: Any, inputs: Any, label: str, batch: int, **kw: Any) -> Any:
+    """``PolicySpec.from_policy`` with the CLI's one-line errors."""
+    from .adapter import get_adapter
+    from .bench.spec import PolicySpec
+
+    try:
+        found = get_adapter(adapter or module)
+    except (ValueError, TypeError) as err:  # "no adapter matches" + one reason per adapter
+        raise CLIError(f"--model {label}: {_flat(err)}") from None
+    try:
+        return PolicySpec.from_policy(
+            module, found, name=label, batch=batch, example_inputs=inputs, **kw
+        )
+    except ValidationError as err:
+        if getattr(err, "field", None) != "example_inputs":
+            raise
+        raise CLIError(
+            f"--model {label}: cannot infer the input shapes of {type(module).__name__} "
+            f"(adapter {found.name!r}); make the factory return (module, "
+            "policyprune.DenoiserInputs(sample, t, cond)) or "
+            "PolicySpec.from_policy(module, example_inputs=...)"
+        ) from None
+
+
+def is_saved_dir(model: str | None) -> bool:
+    """True when ``MODEL`` names a directory (a model written by ``save_pruned``), not a preset.
+
+    >>> is_saved_dir("dp-t"), is_saved_dir(".")
+    (False, True)
+    """
+    return bool(model) and Path(model).is_dir()
+
+
+def pruned_spec(directory: str, factory: str | None, batch: int) -> Any:
+    """The spec of a model saved by ``save_pruned`` in ``directory``: ``factory`` builds the
+    unpruned architecture (``prune.json`` does not record constructor arguments), which
+    ``load_pruned`` cuts and loads.
+
+    >>> pruned_spec(".", None, 1)  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    policyprune.cli.CLIError: MODEL .: expected a directory written by save_pruned ...
+    """
+    from torch import nn
+
+    from .prune.storage import load_pruned
+
+    src = Path(directory)
+    if not (src / "prune.json").is_file():
+        raise CLIError(
+            f"MODEL {directory}: expected a directory written by save_pruned (prune.json and "
+            "model.safetensors), found no prune.json"
+        )
+    if not factory:
+        raise CLIError(
+            f"MODEL {directory}: a saved pruned model needs its unpruned architecture: pass "
+            "--model package.module:factory (a factory building the unpruned model; "
+            "prune.json does not record constructor arguments)"
+        )
+    made, adapter, inputs = _unpack_factory(load_factory(factory), factory)
+    base = made if isinstance(made, nn.Module) else made.policy
+    label = f"{src.name or directory} (pruned)"
+    try:
+        _, result = load_pruned(base, src)
+    except ValidationError:
+        raise
+    except (ValueError, TypeError) as err:
+        raise CLIError(f"MODEL {directory}: {_flat(err)}") from None
+    note = "pruned model from {}: kept {}".format(
+        directory, ", ".join(f"{g}: {k}" for g, k in result.kept.items())
+    )
+    if not isinstance(made, nn.Module):  # a PolicySpec: its sampler holds the cut policy
+        made.name, made.batch, made.notes = label, batch, [*made.notes, note]
+        return made
+    return _spec_of(base, adapter, inputs, label, batch, notes=[note])
+
+
 def resolve_spec(model: str | None, factory: str | None, batch: int) -> Any:
-    """A :class:`PolicySpec` from a preset name or a ``--model`` factory.
+    """A :class:`PolicySpec` from a preset name, a ``--model`` factory, or a directory
+    written by ``save_pruned`` (with ``--model`` building the unpruned architecture).
 
     >>> resolve_spec("dp-t-lowdim", None, batch=1).nfe
     100
     """
     from torch import nn
 
-    from .bench.spec import PolicySpec
-
+    if is_saved_dir(model):
+        return pruned_spec(str(model), factory, batch)
     if model and factory:
-        raise CLIError("give either a preset MODEL or --model package.module:factory, not both")
+        raise CLIError(
+            "give either a preset MODEL or --model package.module:factory, not both "
+            "(both only when MODEL is a directory written by save_pruned)"
+        )
     if factory:
-        made = load_factory(factory)
-        adapter = None
-        if isinstance(made, tuple) and len(made) == 2 and isinstance(made[1], str):
-            made, adapter = made
-        if isinstance(made, PolicySpec):
+        made, adapter, inputs = _unpack_factory(load_factory(factory), factory)
+        if not isinstance(made, nn.Module):  # a PolicySpec
             made.batch = batch
             return made
-        if not isinstance(made, nn.Module):
-            raise CLIError(
-                f"--model {factory}: the factory returned {type(made).__name__}; expected an "
-                "nn.Module, (nn.Module, adapter name) or a PolicySpec"
-            )
-        return PolicySpec.from_policy(made, adapter, name=factory, batch=batch)
+        return _spec_of(made, adapter, inputs, factory, batch)
     name = model or DEFAULT_MODEL
     errors: list[str] = []
     presets = discover_presets(errors)
@@ -157,7 +282,7 @@ def resolve_spec(model: str | None, factory: str | None, batch: int) -> Any:
         extra = f" ({'; '.join(errors)})" if errors else ""
         raise CLIError(
             f"unknown model {name!r}: presets are {known}; or pass --model "
-            f"package.module:factory{extra}"
+            f"package.module:factory, or a directory written by save_pruned{extra}"
         )
     return presets[name][1](batch=batch)
 
@@ -177,13 +302,14 @@ def _model_args(p: argparse.ArgumentParser) -> None:
         "model",
         nargs="?",
         metavar="MODEL",
-        help=f"a preset name (default {DEFAULT_MODEL}; see --list-models)",
+        help=f"a preset name (default {DEFAULT_MODEL}; see --list-models), or a directory "
+        "written by save_pruned (give --model to build its unpruned architecture)",
     )
     p.add_argument(
         "--model",
         dest="factory",
         metavar="PKG.MODULE:FACTORY",
-        help="a factory returning an nn.Module, (module, adapter name) or PolicySpec",
+        help=f"a factory returning {FACTORY_RETURNS}; the current directory is importable",
     )
     p.add_argument("--scheme", help="what-if depth: keep N of each M blocks, e.g. 2:8")
     p.add_argument(

@@ -411,12 +411,18 @@ class ConsistencyDistiller:
     def eps_to_x0(self, eps: Tensor, x: Tensor, n: Tensor) -> Tensor:
         """``parameterization="epsilon"``: the x0 of an epsilon output at (B,) positions ``n``,
         ``clip((x - sqrt(1 - abar) eps) / max(sqrt(abar), eps_alpha_min))`` with the teacher's
-        clipping; position 0 (never used: ``c_out = 0``) maps to ``x``."""
+        clipping; position 0 (never used: ``c_out = 0``) maps to ``x``.
+
+        The clip is straight-through for gradients (forward values are the teacher's): a hard
+        clamp has zero gradient wherever it binds, so a student whose estimates all clip would
+        get no signal back (seen on the toy with an online target: every sample stuck at the
+        clip box's corners)."""
         schedule = self.schedule
         a, b = schedule._noise_coeffs(n.to(x.device), x)  # (B, 1, ..) each
         if self.config.eps_alpha_min is not None:
             a = a.clamp(min=self.config.eps_alpha_min)
-        return schedule.clip((x - b * eps) / a)  # type: ignore[attr-defined]
+        raw = (x - b * eps) / a  # (B, ...)
+        return raw + (schedule.clip(raw) - raw).detach()  # type: ignore[attr-defined]
 
     def _teacher_denoiser(self, cond: Conditioning) -> Callable[[Tensor, Any], Tensor]:
         def make(prepared: Conditioning) -> Callable[[Tensor, Any], Tensor]:
