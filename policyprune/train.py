@@ -50,6 +50,17 @@ Hook = Callable[[int], Any]
 Callback = Callable[[int, float], Any]
 
 
+class _Unset:
+    """The default of a deprecated keyword: "not passed" (its repr keeps signatures stable)."""
+
+    def __repr__(self) -> str:
+        return "UNSET"
+
+
+#: default of deprecated keyword aliases (``clip_grad=``, ``grad_clip=``)
+UNSET: Any = _Unset()
+
+
 class NonFiniteError(FloatingPointError, ValueError):
     """A loss or gradient became NaN or infinite; ``step`` (1-based) and ``what`` say where.
 
@@ -382,6 +393,7 @@ def fit(
 
 
 __all__ = [
+    "UNSET",
     "BatchStream",
     "NonFiniteError",
     "fit",

@@ -69,13 +69,12 @@ from torch import Tensor, nn
 
 from ..adapter import Adapter, Conditioning, check_denoiser_output, get_adapter
 from ..checkpoint import load_state, read_extra, save_state
-from ..errors import InvalidType, InvalidValue
-from ..errors import is_int as _is_int
+from ..errors import InvalidType, InvalidValue, check_int
 from ..errors import is_real as _is_real
 from ..sampling import ConsistencySampler, check_kinds
 from ..sampling.schedules import Schedule
 from ..sampling.solvers import get_solver, guided
-from ..train import fit, resume_path
+from ..train import UNSET, fit, resume_path
 from .config import DistillConfig
 
 FORMAT = "policyprune.distill/1"
@@ -646,7 +645,6 @@ class ConsistencyDistiller:
 
 
 # ---- reference driver ----------------------------------------------------------------------------
-_UNSET: Any = object()
 
 
 def distill(
@@ -664,7 +662,7 @@ def distill(
     check_finite: bool = True,
     progress: bool = True,
     callback: Callable[[int, float], None] | None = None,
-    grad_clip: Any = _UNSET,
+    grad_clip: Any = UNSET,
 ) -> list[float]:
     """Reference loop: ``steps`` optimizer steps of ``loss -> backward -> step -> update_target``
     through :func:`policyprune.train.fit`.
@@ -689,9 +687,8 @@ def distill(
     >>> len(losses), d.step
     (3, 3)
     """
-    if not (_is_int(steps) and steps >= 1):
-        raise ValueError(f"steps: expected an int >= 1, got {steps!r}")
-    if grad_clip is not _UNSET:
+    check_int("steps", steps, low=1)
+    if grad_clip is not UNSET:
         if clip_grad_norm is not None:
             raise ValueError("grad_clip: deprecated alias of clip_grad_norm; pass only one")
         warnings.warn(

@@ -37,14 +37,13 @@ from torch import Tensor, nn
 
 from ..adapter import Adapter
 from ..errors import check_int, check_real
-from ..train import BatchStream, fit, read_extra, resume_path
+from ..train import UNSET, BatchStream, fit, read_extra, resume_path
 from .gates import PruneConfig, insert_gates
 from .surgery import PruneResult, apply_prune, finalize
 
 LossFn = Callable[[nn.Module, Any], Tensor]
 OptimizerFactory = Callable[[Any], torch.optim.Optimizer]
 
-_UNSET: Any = object()
 _KEY = "prune_and_finetune"
 
 
@@ -77,7 +76,7 @@ def prune_and_finetune(
     resume: str | os.PathLike | bool | None = None,
     check_finite: bool = True,
     progress: bool = True,
-    clip_grad: Any = _UNSET,
+    clip_grad: Any = UNSET,
 ) -> PruneRun:
     """Train weights and gates jointly for ``prune_steps``, finalize, fine-tune the cut model.
 
@@ -98,7 +97,7 @@ def prune_and_finetune(
     finetune_steps = check_int("finetune_steps", finetune_steps, low=0)  # type: ignore[assignment]
     lr = check_real("lr", lr, low=0, low_open=True)  # type: ignore[assignment]
     weight_decay = check_real("weight_decay", weight_decay, low=0)  # type: ignore[assignment]
-    if clip_grad is not _UNSET:
+    if clip_grad is not UNSET:
         if clip_grad_norm != 1.0:
             raise ValueError("clip_grad: deprecated alias of clip_grad_norm; pass only one")
         warnings.warn(
