@@ -183,7 +183,9 @@ def to_markdown(data: dict[str, Any]) -> str:
         "",
         f"- **command**: `{data['command']}`",
         f"- **measured**: {data['started']} to {data.get('finished', '(running)')}",
-        f"- **teacher**: `{t['path']}`, training step {t['step']} of {t['planned_steps']}"
+        f"- **teacher**: `{t['path']}`"
+        + (f" (a copy of `{t['source']}`)" if t.get("source") else "")
+        + f", training step {t['step']} of {t['planned_steps']}"
         + ("" if t["finished"] else " (**intermediate checkpoint**: training was still running)"),
         f"- **states**: {data['n_states']} Diffusion Policy test states (`{data['states_file']}`)"
         f" x seeds {data['seeds']}; torch threads {data['threads']}",
@@ -229,6 +231,9 @@ def to_markdown(data: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description="Push-T teacher sampler audit")
     p.add_argument("--teacher", type=Path, default=DEFAULT_TEACHER)
+    p.add_argument(
+        "--source", default=None, help="where --teacher was copied from (a snapshot of a run)"
+    )
     p.add_argument("--states-file", type=Path, default=None)
     p.add_argument("--states", type=int, default=50)
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
@@ -254,6 +259,7 @@ def main(argv: list[str] | None = None) -> None:
         "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "teacher": {
             "path": str(a.teacher),
+            "source": a.source,
             "step": step,
             "planned_steps": meta.get("train", {}).get("steps"),
             "finished": bool(meta.get("finished")),
