@@ -299,3 +299,15 @@ def test_units_across_two_containers_prune_both_towers_alike():
             pruned.vlm.layers[i].linear1.weight, model.vlm.layers[k].linear1.weight
         )
     torch.testing.assert_close(_denoise(adapter, pruned, inp), gated, rtol=0, atol=1e-6)
+
+
+def test_a_graph_tensor_hidden_too_deep_is_a_clear_error_and_the_policy_is_kept():
+    model = InlineDiT()
+    gates = pp.insert_gates(model, pp.PruneConfig(scheme="1:2"), example_inputs=example())
+    nested = model.inp(torch.ones(1, 3))  # a graph tensor ...
+    for _ in range(10):  # ... ten lists deep
+        nested = [nested]
+    model.trunk[0].deep_cache = nested
+    with pytest.raises(RuntimeError, match="no_grad"):
+        pp.finalize(model)
+    assert model.prune_gates is gates and model.trunk[0].deep_cache is nested

@@ -365,7 +365,18 @@ def cut_copy(policy: nn.Module, gates: GateSet | None) -> nn.Module:
                 ids = module.__dict__.get(attr)
                 if ids and removed_ids & set(ids):
                     memo[id(ids)] = type(ids)((k, v) for k, v in ids.items() if k not in removed_ids)
-    pruned = copy.deepcopy(policy, memo)
+    try:
+        pruned = copy.deepcopy(policy, memo)
+    except RuntimeError as err:
+        if "deepcopy protocol" not in str(err):
+            raise
+        # A graph tensor hidden deeper than the search goes: say what to do, not torch's words.
+        raise RuntimeError(
+            "finalize: the policy holds a tensor with autograd history deeper inside an "
+            f"attribute than the copy looks ({_GRAPH_SEARCH_DEPTH} levels of lists / dicts / "
+            "objects); run one forward under torch.no_grad() before finalize, or store the "
+            f"cache closer to the module ({err})"
+        ) from err
     if gates is not None:
         pruned._modules.pop(GATES_ATTR, None)
         left = [
@@ -393,6 +404,9 @@ def _refers_to(fn: Any, gates: GateSet) -> bool:
     return False
 
 
+_GRAPH_SEARCH_DEPTH = 6
+
+
 def _graph_tensors(policy: nn.Module, gates: GateSet | None) -> list[Tensor]:
     # Tensors reachable from the modules' attributes that are not graph leaves. Plain
     # containers and plain objects are searched a few levels deep; parameters are leaves.
@@ -400,7 +414,7 @@ def _graph_tensors(policy: nn.Module, gates: GateSet | None) -> list[Tensor]:
     seen: set[int] = set() if gates is None else {id(gates)}
 
     def visit(obj: Any, depth: int) -> None:
-        if id(obj) in seen or depth > 4:
+        if id(obj) in seen or depth > _GRAPH_SEARCH_DEPTH:
             return
         seen.add(id(obj))
         if isinstance(obj, Tensor):
