@@ -201,3 +201,26 @@ def test_diffusers_dit_head_reads_block_0_refused_or_kept_never_silently_wrong()
     pruned, result = pp.finalize(model)
     assert 0 in result.kept["transformer_blocks"]
     torch.testing.assert_close(_denoise(adapter, pruned, inp), gated, rtol=0, atol=1e-6)
+
+
+def test_generic_pruned_model_saves_loads_and_samples_at_nfe_4(tmp_path):
+    from policyprune.inputs import with_example_inputs
+    from policyprune.sampling import DDIMSampler
+    from policyprune.sampling.schedules import DiscreteSchedule
+
+    torch.manual_seed(0)
+    model, inp = InlineDiT(), example()
+    architecture = copy.deepcopy(model)
+    pp.insert_gates(model, pp.PruneConfig(scheme="1:2"), example_inputs=inp)
+    pruned, result = pp.finalize(model)
+    out = pp.save_pruned(pruned, result, tmp_path / "pruned")
+    loaded, again = pp.load_pruned(architecture, out)  # "generic": found by structure again
+    assert again == result and len(loaded.trunk) == 2
+    adapter = with_example_inputs(GenericAdapter(), inp)
+    schedule = DiscreteSchedule.make(100)
+    noise = torch.randn(2, 6, 3, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        a = DDIMSampler(loaded.eval(), adapter, schedule, nfe=4)(noise, inp.cond)
+        b = DDIMSampler(pruned.eval(), adapter, schedule, nfe=4)(noise, inp.cond)
+    assert a.shape == (2, 6, 3) and torch.isfinite(a).all()
+    torch.testing.assert_close(a, b, rtol=0, atol=0)
