@@ -589,8 +589,9 @@ def register_adapter(
 
     :func:`get_adapter` asks adapters by descending ``priority``; on a tie the bundled ones
     (and plug-ins declared in the ``policyprune.adapters`` entry-point group) come before
-    those registered here, so a catch-all adapter (e.g. a :class:`~policyprune.generic.
-    GenericAdapter` subclass) never shadows a bundled family unless ``priority`` is raised.
+    those registered here, so a catch-all adapter (e.g. a subclass of
+    :class:`~policyprune.generic.GenericAdapter`) never shadows a bundled family unless
+    ``priority`` is raised.
 
     >>> class MyAdapter(Adapter):
     ...     name = "my-policy"
