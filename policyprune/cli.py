@@ -1,8 +1,16 @@
 """The ``policyprune`` command line: ``analyze`` (and ``export``); room for ``prune``/``distill``.
 
 Each subcommand is one ``add_<name>(subparsers)`` function that registers its options and a
-``run`` function; :func:`main` parses, dispatches and turns bad input into one-line errors
-(exit code 2) without a traceback.
+``run`` function; :func:`main` parses and dispatches. Exit codes:
+
+* 0: done;
+* 2: bad input -- a :class:`policyprune.errors.ValidationError` (every flag check raises
+  :class:`CLIError`, one of them; the library raises ``InvalidValue`` / ``InvalidType`` /
+  ``CorruptArtifact``) or a ``FileNotFoundError`` (an input path that does not exist): one line
+  on stderr, no traceback;
+* 1: the operation failed on good input (an export that does not convert, a parity failure,
+  :class:`~policyprune.errors.WriteFailed` such as a full disk): one line; any other exception
+  is a bug in policyprune: its traceback is printed, exit code 1.
 
 Models are presets -- discovered by asking every registered adapter for ``presets()``, so no
 family is named here -- or ``--model package.module:factory`` (the factory returns an
@@ -21,25 +29,31 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import os
 import sys
+import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from .errors import ValidationError
+from .errors import ValidationError, WriteFailed
 
 DEFAULT_MODEL = "dp-t"
 EXIT_USAGE = 2
 EXIT_FAILURE = 1
 
 
-class CLIError(Exception):
-    """Bad input: printed as one line, exit code 2.
+class CLIError(ValidationError, ValueError):
+    """Bad input on the command line: printed as one line, exit code 2.
 
     >>> main(["analyze", "--nfe", "0"])
     2
     """
+
+    def __init__(self, message: str) -> None:
+        self.field, self.expected, self.got = "command line", "valid options", message
+        ValueError.__init__(self, message)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -64,8 +78,25 @@ def _int_at_least(minimum: int) -> Callable[[str], int]:
     return parse
 
 
+def _float_above(minimum: float) -> Callable[[str], float]:
+    """An argparse ``type`` accepting finite floats > ``minimum`` (``nan`` and ``inf`` are
+    refused: argparse's ``float`` accepts both)."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not math.isfinite(value) or value <= minimum:
+            raise argparse.ArgumentTypeError(f"expected a finite number > {minimum}, got {text}")
+        return value
+
+    return parse
+
+
 _positive_int = _int_at_least(1)
 _nonneg_int = _int_at_least(0)
+_positive_float = _float_above(0)
 
 
 def _one_line(err: BaseException) -> str:
@@ -287,13 +318,39 @@ def resolve_spec(model: str | None, factory: str | None, batch: int) -> Any:
     return presets[name][1](batch=batch)
 
 
+def _check_what_if(scheme: str | None, score: str) -> None:
+    """Check ``--scheme`` / ``--score`` before any model is built."""
+    from .prune.scheme import parse_runs
+    from .prune.scoring import METHODS
+
+    if scheme is not None:
+        try:
+            parse_runs(scheme)
+        except (ValueError, TypeError) as err:
+            raise CLIError(f"--scheme: {_one_line(err)}") from None
+    if score not in METHODS:
+        raise CLIError(f"--score: expected one of {list(METHODS)}, got {score!r}")
+
+
 def _what_if(
     spec: Any, scheme: str | None, score: str, sampler: str | None, nfe: int | None
 ) -> Any:
-    if scheme:
-        spec = spec.pruned(scheme, method=score)
-    if sampler or nfe:
-        spec = spec.with_sampler(sampler or "consistency", nfe)
+    # The flags are checked up front; what is left here is whether they fit this model
+    # (a scheme that does not tile its blocks, a sampler its schedule lacks): input errors too.
+    try:
+        if scheme:
+            spec = spec.pruned(scheme, method=score)
+        if sampler or nfe:
+            spec = spec.with_sampler(sampler or "consistency", nfe)
+    except ValidationError:
+        raise
+    except (ValueError, TypeError) as err:
+        flags = " ".join(
+            f"{k} {v}"
+            for k, v in (("--scheme", scheme), ("--sampler", sampler), ("--nfe", nfe))
+            if v is not None
+        )
+        raise CLIError(f"{flags}: {_one_line(err)}") from None
     return spec
 
 
@@ -331,9 +388,9 @@ def _check_out(path: str | None, flag: str, suffix: str | None = None) -> None:
         return
     from .atomic import check_output_path
 
-    try:
+    try:  # a missing directory is created when the file is written
         out = check_output_path(path, flag)
-    except (FileNotFoundError, ValueError) as err:
+    except ValueError as err:
         raise CLIError(str(err)) from None
     if suffix and out.suffix.lower() != suffix:
         raise CLIError(f"{flag} {path}: expected a {suffix} file")
@@ -374,7 +431,7 @@ def add_analyze(sub: Any) -> None:
     )
     p.add_argument(
         "--budget",
-        type=float,
+        type=_positive_float,
         default=3.0,
         help="seconds after which a graph's timing stops early (min 3 calls)",
     )
@@ -410,8 +467,7 @@ def run_analyze(args: argparse.Namespace) -> int:
         backends = parse_backends(args.backend)
     except ValueError as err:
         raise CLIError(str(err)) from None
-    if args.budget <= 0:
-        raise CLIError(f"--budget: expected seconds > 0, got {args.budget}")
+    _check_what_if(args.scheme, args.score)
     _check_out(args.json, "--json path")
     _check_out(args.plot, "--plot path", ".png")
     if args.plot:
@@ -479,6 +535,7 @@ def run_export(args: argparse.Namespace) -> int:
     from .deploy.api import SUFFIX, export
 
     _check_out(args.out, "--out path", SUFFIX[args.format])
+    _check_what_if(args.scheme, args.score)
     spec = _what_if(
         resolve_spec(args.model, args.factory, args.batch),
         args.scheme,
@@ -536,9 +593,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the CLI; returns the exit code (0 ok, 2 bad input, 1 export/parity failure).
+    """Run the CLI; returns the exit code (see the module docstring: 0 ok, 2 bad input, 1 a
+    failed operation or a bug, with its traceback).
 
-    >>> main(["analyze", "--backend", "tpu"])
+    >>> main(["analyze", "--budget", "nan"])
     2
     """
     from .deploy.onnx import ExportError
@@ -551,18 +609,22 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.print_help()
             return EXIT_USAGE
         return int(args.func(args) or 0)
-    except CLIError as err:
-        print(f"policyprune: error: {err}", file=sys.stderr)
-        return EXIT_USAGE
-    except (ValueError, TypeError, FileNotFoundError, ImportError) as err:
+    except (ValidationError, FileNotFoundError) as err:
         print(f"policyprune: error: {_one_line(err)}", file=sys.stderr)
         return EXIT_USAGE
-    except (ExportError, ParityError) as err:
+    except (ExportError, ParityError, WriteFailed) as err:
         print(f"policyprune: error: {_one_line(err)}", file=sys.stderr)
         return EXIT_FAILURE
     except KeyboardInterrupt:
         print("policyprune: interrupted", file=sys.stderr)
         return 130
+    except Exception:  # noqa: BLE001 - anything else is a bug: show it as one
+        traceback.print_exc()
+        print(
+            "policyprune: internal error (a bug, not bad input): please report the traceback",
+            file=sys.stderr,
+        )
+        return EXIT_FAILURE
 
 
 if __name__ == "__main__":

@@ -185,8 +185,13 @@ def test_the_schema_rejects_what_it_should():
         (["--model", f"{__name__}:exploding"], "the factory raised RuntimeError: no weights"),
         (["no-such-preset"], "unknown model 'no-such-preset': presets are dp-t"),
         (["dp-t", "--model", MODEL], "not both"),
-        (["--json", "/no/such/dir/out.json"], "directory /no/such/dir does not exist"),
-        (["--plot", "/no/such/dir/out.png"], "directory /no/such/dir does not exist"),
+        # a missing directory is created on write; a file where a directory belongs is refused
+        (["--json", f"{__file__}/out.json"], f"({__file__} is not a directory)"),
+        (["--plot", f"{__file__}/out.png"], f"({__file__} is not a directory)"),
+        (["--budget", "nan"], "--budget: expected a finite number > 0, got nan"),
+        (["--budget", "0"], "--budget: expected a finite number > 0, got 0"),
+        (["--scheme", "5:4"], "--scheme: scheme '5:4': N must be <= M"),
+        (["--score", "best"], "--score: expected one of"),
         (["--plot", "out.svg"], "expected a .png file"),
         (["--compare"], "--compare needs a compressed variant"),
     ],
@@ -199,8 +204,8 @@ def test_bad_input_is_one_line_exit_2(capsys, argv, message):
 
 
 def test_export_path_in_missing_directory(capsys):
-    code, _, err = run(capsys, "export", "--model", MODEL, "--out", "/no/such/dir/p.onnx")
-    assert code == 2 and "directory /no/such/dir does not exist" in err
+    code, _, err = run(capsys, "export", "--model", MODEL, "--out", f"{__file__}/p.onnx")
+    assert code == 2 and f"({__file__} is not a directory)" in err
     code, _, err = run(capsys, "export", "--model", MODEL, "--out", "p.mlpackage")
     assert code == 2 and "expected a .onnx file" in err
 

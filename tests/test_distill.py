@@ -318,9 +318,9 @@ def test_output_shape_mismatch():
     d = ConsistencyDistiller(TinyNet(out=3), TinyNet(), s, a)
     with pytest.raises(ValueError, match=r"teacher output: expected shape \(8, 2\).*got \(8, 3\)"):
         d.loss(_batch())
-    d = ConsistencyDistiller(TinyNet(), TinyNet(out=3), s, a)
-    with pytest.raises(ValueError, match=r"student output: expected shape \(8, 2\).*got \(8, 3\)"):
-        d.loss(_batch())
+    # a student of another output shape is refused at construction (issue #17 item 10)
+    with pytest.raises(ValueError, match=r"student: expected the teacher's output shape"):
+        ConsistencyDistiller(TinyNet(), TinyNet(out=3), s, a)
 
 
 def test_bad_construction_and_batches():

@@ -202,9 +202,10 @@ def _to(value: Any, device: torch.device) -> Any:
 
 
 def check_same_io(adapter: Adapter, teacher: nn.Module, student: nn.Module) -> None:
-    """Refuse a student whose inputs or outputs differ from the teacher's (action dim, horizon):
-    one forward of both on the adapter's example inputs (batch 1, eval mode, no grad; the
-    global RNG is restored), instead of an error from inside the model at the first loss.
+    """Refuse a student whose action shape (action dim, horizon) differs from the teacher's, or
+    that cannot take the teacher's inputs: the adapter's action shapes, then one student
+    forward on the teacher's example inputs (batch 1, eval mode, no grad, global RNG restored;
+    the teacher is not called), instead of an error from inside the model at the first loss.
 
     >>> from policyprune.adapters.dpt import TransformerForDiffusion
     >>> make = lambda out: TransformerForDiffusion(2, out, horizon=8, n_obs_steps=2,
@@ -212,11 +213,10 @@ def check_same_io(adapter: Adapter, teacher: nn.Module, student: nn.Module) -> N
     >>> check_same_io(get_adapter(make(2)), make(2), make(3))
     Traceback (most recent call last):
     ...
-    policyprune.errors.InvalidValue: student: expected outputs of the teacher's shape (1, 8, 2), got (1, 8, 3); teacher and student must share action dim and horizon
+    policyprune.errors.InvalidValue: student: expected the teacher's output shape (1, 8, 2), got (1, 8, 3); teacher and student must share action dim and horizon
     """
     hint = "teacher and student must share action dim and horizon"
-    devices = {p.device for m in (teacher, student) for p in m.parameters()}
-    cuda = [d.index or 0 for d in devices if d.type == "cuda"]
+    cuda = sorted({p.device.index or 0 for p in student.parameters() if p.device.type == "cuda"})
     device = next((p.device for p in student.parameters()), torch.device("cpu"))
     with torch.random.fork_rng(devices=cuda), torch.no_grad():
         try:
@@ -231,10 +231,9 @@ def check_same_io(adapter: Adapter, teacher: nn.Module, student: nn.Module) -> N
                 str(tuple(shapes[1])),
                 hint,
             )
-        with _eval_mode(teacher), _eval_mode(student):
-            t_out = adapter.denoise(teacher, inputs.sample, inputs.t, inputs.cond)
+        with _eval_mode(student):
             try:
-                s_out = adapter.denoise(
+                out = adapter.denoise(
                     student,
                     _to(inputs.sample, device),
                     _to(inputs.t, device),
@@ -248,11 +247,12 @@ def check_same_io(adapter: Adapter, teacher: nn.Module, student: nn.Module) -> N
                     f"{type(err).__name__}: {first}",
                     hint,
                 ) from None
-    if tuple(s_out.shape) != tuple(t_out.shape):
+    # a denoiser returns one value per sample entry: the teacher's output has the sample's shape
+    if tuple(out.shape) != tuple(inputs.sample.shape):
         raise InvalidValue(
             "student",
-            f"outputs of the teacher's shape {tuple(t_out.shape)}",
-            str(tuple(s_out.shape)),
+            f"the teacher's output shape {tuple(inputs.sample.shape)}",
+            str(tuple(out.shape)),
             hint,
         )
 
