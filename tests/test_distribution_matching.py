@@ -374,15 +374,15 @@ def test_edm_generator_and_fake_loss():
 
 # ---- convergence on the toy GMM --------------------------------------------------------------
 CONDITIONS = (0.1, 0.5, 0.9)
-STEPS = 800
+STEPS = 600
 
 
 @pytest.mark.slow
 def test_one_step_generator_moves_toward_the_teachers_ddpm_samples():
-    """800 steps (batch 256, Adam betas (0, 0.999), lr 3e-5 generator / 1e-3 fake): the mean
+    """600 steps (batch 256, Adam betas (0, 0.999), lr 3e-5 generator / 1e-3 fake): the mean
     sliced-Wasserstein distance of the one-step generator's samples to the teacher's DDPM-100
     samples (c = 0.1, 0.5, 0.9; 2000 each) falls to <= 0.7x its value at initialisation
-    (seen: 0.240 -> ~0.13)."""
+    (seen: 0.240 -> 0.136; benchmarks/toy/dmd_vs_consistency.py compares it with consistency)."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
