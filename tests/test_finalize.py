@@ -311,3 +311,28 @@ def test_a_graph_tensor_hidden_too_deep_is_a_clear_error_and_the_policy_is_kept(
     with pytest.raises(RuntimeError, match="no_grad"):
         pp.finalize(model)
     assert model.prune_gates is gates and model.trunk[0].deep_cache is nested
+
+
+class CountedLoop(InlineDiT):
+    """A forward that walks ``range(self.depth)``, a count stored at construction."""
+
+    def __init__(self) -> None:
+        super().__init__(depth=4)
+        self.depth = 4
+
+    def forward(self, sample, t, obs):
+        c = self.cond(torch.cat([obs, t.float()[:, None] / 100], dim=-1))
+        x = self.inp(sample)
+        for i in range(self.depth):
+            x = self.trunk[i](x, c)
+        return self.out(x)
+
+
+def test_a_cut_model_whose_forward_fails_is_refused_naming_the_error():
+    model = CountedLoop()
+    inp = example()
+    gates = pp.insert_gates(model, pp.PruneConfig(scheme="1:2"), example_inputs=inp)
+    with pytest.raises(CutMismatch, match="forward fails.*IndexError.*on_depth_changed") as err:
+        pp.finalize(model)
+    assert isinstance(err.value.failure, IndexError) and err.value.max_diff == float("inf")
+    assert model.prune_gates is gates and len(model.trunk) == 4

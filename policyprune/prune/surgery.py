@@ -49,8 +49,9 @@ CHECK_BATCH = 2
 class CutMismatch(InvalidValue):
     """:func:`finalize`'s self-check failed: the cut model differs from the hard-gated one.
 
-    ``output`` names the output with the largest difference, ``max_diff`` is that difference,
-    and ``readers`` lists the reads of removed blocks from outside their own forward (each a
+    ``output`` names the output with the largest difference, ``max_diff`` is that difference
+    (``inf`` when the cut model's forward raised: ``failure`` is then that error), and
+    ``readers`` lists the reads of removed blocks from outside their own forward (each an
     :class:`OutsideRead`) found by tracing the gated model.
 
     >>> err = CutMismatch("output", 0.4, [OutsideRead("blocks.0", "blocks.0.norm.emb", "")])
@@ -58,8 +59,15 @@ class CutMismatch(InvalidValue):
     ('blocks.0', True)
     """
 
-    def __init__(self, output: str, max_diff: float, readers: list[OutsideRead], hint: str = ""):
+    def __init__(
+        self,
+        output: str,
+        max_diff: float,
+        readers: list[OutsideRead],
+        failure: BaseException | None = None,
+    ) -> None:
         self.output, self.max_diff, self.readers = output, max_diff, list(readers)
+        self.failure = failure
         if readers:
             found = "; ".join(r.describe() for r in readers[:5])
             blocks = ", ".join(dict.fromkeys(r.block for r in readers))
@@ -72,11 +80,22 @@ class CutMismatch(InvalidValue):
             why = (
                 "no removed block is read from outside the block loop; when a block's role "
                 "depends on its index (e.g. cross- and self-attention alternating), declare "
-                "Adapter.pruning_unit so tied blocks are kept or dropped together"
+                "Adapter.pruning_unit so tied blocks are kept or dropped together; when the "
+                "forward counts its blocks itself (a stored depth), the adapter's "
+                "on_depth_changed must update that count"
+            )
+        if failure is not None:
+            what = (
+                "the cut model's forward fails where the hard-gated one runs "
+                f"({type(failure).__name__}: {failure})"
+            )
+        else:
+            what = (
+                "the cut model differs from the hard-gated one: max |diff| "
+                f"{max_diff:.3g} at {output}"
             )
         message = (
-            f"finalize: the cut model differs from the hard-gated one: max |diff| "
-            f"{max_diff:.3g} at {output}; {why}{hint}. The policy is unchanged (gates attached); "
+            f"finalize: {what}; {why}. The policy is unchanged (gates attached); "
             "finalize(..., check=False) skips this check"
         )
         super().__init__(
@@ -451,7 +470,12 @@ def self_check(
     """Raise :class:`CutMismatch` unless ``pruned`` computes what the hard-gated ``gated``
     computes on ``inputs`` (both in eval mode, without gradients; modes are restored)."""
     reference = _run(gated, adapter, inputs)
-    output = _run(pruned, adapter, inputs)
+    try:
+        output = _run(pruned, adapter, inputs)
+    except Exception as err:  # noqa: BLE001 - the gated model ran: the cut broke the model
+        removed = _removed_paths(gated, adapter, result)
+        readers = find_outside_reads(gated, adapter, removed, inputs)
+        raise CutMismatch("the cut model's forward", float("inf"), readers, err) from err
     worst = _largest_difference(reference, output)
     if worst is None:
         return
