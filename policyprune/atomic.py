@@ -173,6 +173,16 @@ _locks: dict[str, tuple[threading.RLock, list[Any]]] = {}
 _locks_guard = threading.Lock()
 
 
+def _forget_locks_after_fork() -> None:
+    # A forked child shares the parent's flock (same open file description) but must not
+    # believe it holds it: it takes its own on its next write.
+    global _locks, _locks_guard
+    _locks, _locks_guard = {}, threading.Lock()
+
+
+os.register_at_fork(after_in_child=_forget_locks_after_fork)
+
+
 @contextmanager
 def _parent_lock(final: Path) -> Iterator[int | None]:
     """Exclusive ``flock`` on ``final``'s parent directory, re-entrant inside one process

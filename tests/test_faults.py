@@ -58,6 +58,7 @@ import os
 import re
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -531,6 +532,7 @@ def test_sweep_budget_nan(capsys):
 
 WORKER = """
 import sys
+import time
 from pathlib import Path
 sys.path.insert(0, {root!r})
 from benchmarks.pusht.sweep import record_invocation
@@ -563,3 +565,29 @@ def test_prune_result_rejects_non_finite_probabilities():
             original_depth={"decoder": 2},
             probabilities={"decoder[0:2]": [NAN, 1.0]},
         )
+
+
+LOCKER = """
+import sys, time
+from policyprune.atomic import update_lock
+print("ready", flush=True)
+start = time.monotonic()
+with update_lock(sys.argv[1]):
+    print(round(time.monotonic() - start, 3), flush=True)
+"""
+
+
+@pytest.mark.slow
+def test_update_lock_is_exclusive_across_processes_and_reentrant(tmp_path):
+    target = tmp_path / "provenance.json"
+    child = subprocess.Popen(
+        [sys.executable, "-c", LOCKER, str(target)], stdout=subprocess.PIPE, text=True
+    )
+    with atomic.update_lock(target):
+        with atomic.atomic_path(target) as tmp:  # re-entrant: the writer takes the same lock
+            tmp.write_text("{}")
+        assert child.stdout.readline().strip() == "ready"
+        time.sleep(1.0)  # the child asks for the lock now and must wait for us
+    waited = float(child.stdout.readline())
+    assert child.wait(timeout=60) == 0
+    assert waited > 0.5, f"the second process got the lock after {waited} s, while it was held"
