@@ -521,13 +521,22 @@ def test_cli_bug_is_a_traceback_exit_1(capsys, monkeypatch):
     )
 
 
-def test_sweep_budget_nan(capsys):
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--budget", "nan"], "--budget: expected a finite factor > 0, got nan"),
+        (["--teacher-minutes", "inf"], "--teacher-minutes: expected a finite factor > 0, got inf"),
+        (["--states", "0"], "--states: expected an integer >= 1, got 0"),
+        (["--threads", "1.5"], "--threads: expected an integer >= 1, got 1.5"),
+    ],
+)
+def test_sweep_budget_nan(capsys, argv, message):
     from benchmarks.pusht import sweep
 
     with pytest.raises(SystemExit) as info:
-        sweep.main(["--budget", "nan"])
+        sweep.main(argv)
     assert info.value.code == 2
-    assert "--budget: expected a finite factor > 0, got nan" in capsys.readouterr().err
+    assert message in capsys.readouterr().err
 
 
 WORKER = """

@@ -40,7 +40,7 @@ import torch
 from torch import nn
 
 from policyprune.atomic import update_lock
-from policyprune.errors import check_real
+from policyprune.errors import check_int, check_real
 
 from .compress import (
     Budget,
@@ -554,7 +554,8 @@ def _now() -> str:
 
 
 def _budget(text: str) -> float:
-    """``--budget``: a finite factor > 0 (argparse's ``float`` takes ``nan`` and ``inf``).
+    """``--budget`` (and ``--teacher-minutes``): a finite number > 0 (argparse's ``float``
+    takes ``nan`` and ``inf``).
 
     >>> _budget("0.5")
     0.5
@@ -569,6 +570,20 @@ def _budget(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a finite factor > 0, got {text}") from None
 
 
+def _positive_int(text: str) -> int:
+    """``--states`` / ``--threads``: an integer >= 1.
+
+    >>> _positive_int("0")
+    Traceback (most recent call last):
+    ...
+    argparse.ArgumentTypeError: expected an integer >= 1, got 0
+    """
+    try:
+        return int(check_int("count", int(text), low=1))  # type: ignore[arg-type]
+    except (ValueError, TypeError):
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text}") from None
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description="Push-T compression sweep (LightDP Table 2)")
     p.add_argument(
@@ -581,8 +596,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument(
         "--budget", type=_budget, default=1.0, help="scale the per-cell training steps (> 0)"
     )
-    p.add_argument("--teacher-minutes", type=float, default=None)
-    p.add_argument("--states", type=int, default=None, help="eval states (default 50; smoke 2)")
+    p.add_argument("--teacher-minutes", type=_budget, default=None)
+    p.add_argument(
+        "--states", type=_positive_int, default=None, help="eval states (default 50; smoke 2)"
+    )
     p.add_argument("--seeds", type=int, nargs="+", default=None)
     p.add_argument("--only", default=None, help="regex over cell names")
     p.add_argument("--no-latency", action="store_true")
@@ -600,7 +617,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     p.add_argument("--data", type=Path, default=DEFAULT_DATA)
     p.add_argument("--eval-states-file", type=Path, default=None)
-    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--threads", type=_positive_int, default=1)
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     cfg = smoke_config() if a.smoke else full_config(a.budget)
