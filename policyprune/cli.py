@@ -18,9 +18,10 @@ family is named here -- or ``--model package.module:factory`` (the factory retur
 :class:`~policyprune.bench.PolicySpec`; the current directory is importable), or a directory
 written by ``save_pruned`` together with ``--model`` building its unpruned architecture.
 
-Example:
-    >>> # policyprune analyze                       # dp-t, torch + onnxruntime + coreml
-    >>> # policyprune analyze dp-t --scheme 2:8 --nfe 4 --compare --json out.json
+Example (shell: ``policyprune analyze`` measures dp-t on torch, onnxruntime and coreml;
+``policyprune analyze dp-t --scheme 2:8 --nfe 4 --compare --json out.json`` compares it with a
+pruned, 4-step variant), and bad input in one line with exit code 2:
+
     >>> main(["analyze", "--backend", "tpu"])
     2
 """
@@ -449,9 +450,13 @@ def add_analyze(sub: Any) -> None:
 
 
 def run_analyze(args: argparse.Namespace) -> int:
-    """``policyprune analyze``: measure, print the tables, write JSON / plot.
+    """``policyprune analyze``: measure, print the tables, write JSON / plot. Flags are
+    checked before any model is built:
 
-    >>> # main(["analyze", "dp-t", "--backend", "torch"])
+    >>> run_analyze(build_parser().parse_args(["analyze", "--compare"]))
+    Traceback (most recent call last):
+    ...
+    policyprune.cli.CLIError: --compare needs a compressed variant: give --scheme and/or --nfe
     """
     from rich.console import Console
 
@@ -528,9 +533,13 @@ def add_export(sub: Any) -> None:
 
 
 def run_export(args: argparse.Namespace) -> int:
-    """``policyprune export``: write the graph, print its spec and parity.
+    """``policyprune export``: write the graph, print its spec and parity. The output path
+    is checked before any model is built:
 
-    >>> # main(["export", "dp-t", "--nfe", "4", "--out", "dp.onnx"])
+    >>> run_export(build_parser().parse_args(["export", "--out", "dp.mlpackage"]))
+    Traceback (most recent call last):
+    ...
+    policyprune.cli.CLIError: --out path dp.mlpackage: expected a .onnx file
     """
     from .deploy.api import SUFFIX, export
 
