@@ -187,6 +187,7 @@ class ConsistencySampler(Sampler):
             a narrower noise, as some consistency samplers do).
         parameterization: ``"sample"`` (``F`` read as x0) or ``"epsilon"`` (``F`` read as
             epsilon, x0 derived with the schedule's clipping), as ``DistillConfig``.
+        eps_alpha_min: with ``"epsilon"``: lower clamp of the ``sqrt(abar)`` denominator.
 
     A distiller builds one on its EMA target (``distiller.sampler(nfe=4)``); built directly:
 
@@ -225,6 +226,7 @@ class ConsistencySampler(Sampler):
         elif nfe is None:
             raise InvalidValue("nfe", "an int >= 1 (or positions=)", "None")
         scale = check_real("noise_scale", noise_scale, low=0, low_open=True)
+        check_real("eps_alpha_min", eps_alpha_min, low=0, low_open=True, optional=True)
         if parameterization not in ("sample", "epsilon"):
             raise InvalidValue(
                 "parameterization", "one of ['sample', 'epsilon']", repr(parameterization)
