@@ -449,3 +449,20 @@ def test_fit_checkpoint_resume_matches_an_uninterrupted_run(tmp_path):
     other.load(tmp_path / "own")
     assert other.draws == 6
     assert all(torch.equal(a, b) for a, b in zip(other.fake.parameters(), whole.fake.parameters()))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("nfe", [1, 2])
+def test_generator_sampler_exports_to_onnx_with_parity(nfe, tmp_path):
+    pytest.importorskip("onnxruntime")
+    from policyprune.deploy import export
+
+    d = _make(DistributionMatchingConfig(nfe=nfe), perturb_fake=False, generator_seed=3)
+    result = export(
+        d.sampler().eval(),
+        tmp_path / "g.onnx",
+        example_inputs=gmm.GMMAdapter().example_inputs(d.generator, 2),
+    )
+    names = [i.name for i in result.spec.inputs]
+    assert names == (["c", "noise", "step_noise"] if nfe == 2 else ["c", "noise"])
+    assert result.parity.max_abs_err <= 1e-5
