@@ -1,9 +1,12 @@
 """The library's validation errors and the one number checker every config and CLI flag uses.
 
 Bad input raises :class:`InvalidValue` (a ``ValueError``) or :class:`InvalidType` (a
-``TypeError``): existing ``except ValueError`` / ``except TypeError`` code keeps working, and the
-CLI maps exactly these two (and only these) to one line on stderr and exit code 2. Any other
-exception is a bug and shows as one (traceback, exit code 1).
+``TypeError``); an unusable saved file raises :class:`CorruptArtifact` (a ``ValueError``).
+Existing ``except ValueError`` / ``except TypeError`` code keeps working. All three are
+:class:`ValidationError`\ s: the CLI maps those (and ``FileNotFoundError`` for a missing input
+path) to one line on stderr and exit code 2. :class:`WriteFailed` (an ``OSError``: disk full,
+read-only) means good input on a machine that refused the write. Any other exception is a bug
+and shows as one (traceback, exit code 1).
 
 Every message names the field, what was expected and what was received::
 
