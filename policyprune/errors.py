@@ -3,7 +3,7 @@
 Bad input raises :class:`InvalidValue` (a ``ValueError``) or :class:`InvalidType` (a
 ``TypeError``); an unusable saved file raises :class:`CorruptArtifact` (a ``ValueError``).
 Existing ``except ValueError`` / ``except TypeError`` code keeps working. All three are
-:class:`ValidationError`\ s: the CLI maps those (and ``FileNotFoundError`` for a missing input
+:class:`ValidationError` subclasses: the CLI maps those (and ``FileNotFoundError`` for a missing input
 path) to one line on stderr and exit code 2. :class:`WriteFailed` (an ``OSError``: disk full,
 read-only) means good input on a machine that refused the write. Any other exception is a bug
 and shows as one (traceback, exit code 1).
