@@ -71,3 +71,55 @@ def test_api_reference_is_current_and_every_public_name_has_an_example():
         if ">>>" not in (getattr(importlib.import_module(module), name).__doc__ or "")
     ]
     assert not missing, f"public names without a docstring example: {missing}"
+
+
+# ---- docstring examples that run --------------------------------------------------------------
+SOURCES = ("policyprune", "adapters", "benchmarks")
+# A `>>>` prompt holding only a comment: doctest drops it silently, so it reads as an example but
+# never runs (and a docstring made of such lines passes the "has an example" check vacuously).
+COMMENT_PROMPT = re.compile(r"^\s*>>>\s*#")
+
+
+def comment_only_examples(source: str, filename: str = "<string>") -> list[str]:
+    """``"name:line"`` of every docstring line in ``source`` that is a comment-only ``>>>``."""
+    import ast
+
+    found = []
+    tree = ast.parse(source, filename)
+    nodes = [tree, *ast.walk(tree)]
+    for node in nodes:
+        if not isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef):
+            continue
+        doc = ast.get_docstring(node, clean=False)
+        if not doc:
+            continue
+        name = getattr(node, "name", "<module>")
+        first = node.body[0].lineno  # where the docstring starts
+        found += [
+            f"{name}:{first + i}"
+            for i, line in enumerate(doc.splitlines())
+            if COMMENT_PROMPT.match(line)
+        ]
+    return sorted(set(found), key=lambda s: (s.split(":")[0], int(s.split(":")[1])))
+
+
+def test_comment_only_examples_are_detected():
+    good = 'def f():\n    """Sum.\n\n    >>> 1 + 1  # a comment after code is fine\n    2\n    """\n'
+    bad = 'def g():\n    """Sum.\n\n    >>> # g(1) == 2\n    """\n'
+    mixed = 'class C:\n    """C.\n\n    >>> x = 1\n    >>> # x + 1 == 2\n    """\n'
+    assert comment_only_examples(good) == []
+    assert comment_only_examples(bad) == ["g:4"]
+    assert comment_only_examples(mixed) == ["C:5"]
+
+
+def test_docstring_examples_are_not_comment_only():
+    offenders = [
+        f"{path.relative_to(ROOT)}::{where}"
+        for package in SOURCES
+        for path in sorted((ROOT / package).rglob("*.py"))
+        for where in comment_only_examples(path.read_text(), str(path))
+    ]
+    assert not offenders, (
+        "docstring lines `>>> # ...` never run (doctest skips comment-only examples): make them "
+        f"real examples or prose: {offenders}"
+    )

@@ -20,7 +20,9 @@ random weights), labelled as such in the notes and component names:
 The weights are random: the preset measures cost (params, FLOPs, latency), not behaviour.
 
 Example:
-    >>> # spec = PRESETS["mode"](); spec.nfe, spec.sampler_kind == (10, "EDMSampler")
+    Sketch, not run as a doctest (it builds the 686 M-parameter model)::
+
+        spec = PRESETS["mode"](); spec.nfe, spec.sampler_kind == (10, "EDMSampler")
 """
 
 from __future__ import annotations
@@ -170,8 +172,10 @@ def build_denoiser(kwargs: dict[str, Any] | None = None, seed: int = 0) -> GCDen
 def mode(batch: int = 1, seed: int = 0) -> Any:
     """MoDE, CALVIN: ResNet-50 and CLIP-text stand-ins + the 685.9 M MoE denoiser, EDM 10 steps.
 
-    >>> # [c.name for c in mode().components()]
-    >>> # ['image encoder (ResNet-50 stand-in)', 'goal encoder (CLIP text stand-in)', 'denoiser']
+    Sketch, not run as a doctest (it builds the 686 M-parameter model)::
+
+        [c.name for c in mode().components()]
+        ['image encoder (ResNet-50 stand-in)', 'goal encoder (CLIP text stand-in)', 'denoiser']
     """
     from policyprune.adapters.mdtv.presets import CLIPTextLikeEncoder, example_tokens
     from policyprune.bench.spec import Component, PolicySpec

@@ -45,7 +45,9 @@ def load_eval_states(path: str | os.PathLike, split: str = "test") -> np.ndarray
 
     Raises ``ValueError`` for a missing file or key, or entries that are not finite 5-vectors.
 
-    >>> # load_eval_states("../shared/datasets/pusht/pusht_eval_states.json").shape == (50, 5)
+    >>> path = Path(__file__).parent / "data" / "pusht_eval_states.json"  # vendored
+    >>> load_eval_states(path).shape, load_eval_states(path, "held_out").shape
+    ((50, 5), (50, 5))
     """
     path = Path(path)
     if not path.is_file():

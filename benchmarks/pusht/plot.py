@@ -1,7 +1,9 @@
 """Score vs latency of every sweep row, with the Pareto front (needs matplotlib).
 
 Example:
-    >>> # pareto_plot(collect(run_dir), Path("pusht_pareto.png"))
+    Sketch, not run as a doctest (it needs a finished sweep folder)::
+
+        pareto_plot(collect(run_dir), Path("pusht_pareto.png"))
 """
 
 from __future__ import annotations

@@ -183,7 +183,9 @@ class ChunkPolicy:
     actions ``[To - 1 : To - 1 + Ta]`` (Diffusion Policy's ``predict_action``). Noise comes from
     a seeded generator, so a rollout is reproducible.
 
-    >>> # policy = ChunkPolicy(DDIMSampler(model, adapter, schedule, 10), normalizer, 2, 8, 0)
+    Sketch, not run as a doctest (it needs a trained model and its normaliser)::
+
+        policy = ChunkPolicy(DDIMSampler(model, adapter, schedule, 10), normalizer, 2, 8, 0)
     """
 
     def __init__(

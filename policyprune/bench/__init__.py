@@ -7,7 +7,11 @@
 
 Example:
     >>> from policyprune.bench import PolicySpec, analyze
-    >>> # analyze(PolicySpec.from_policy(model), backends="torch,onnxruntime").to_json()
+    >>> callable(analyze) and hasattr(PolicySpec, "from_policy")
+    True
+
+    then ``analyze(PolicySpec.from_policy(model), backends="torch,onnxruntime").to_json()``
+    (it times every component, so it is not run here).
 """
 
 from __future__ import annotations

@@ -11,10 +11,11 @@ Totals (per backend):
   a small CPU), so a 100-step DDPM teacher is reported per call x NFE there;
 * ``total`` = encoders + sampler when measured, else encoders + prepare + denoiser total.
 
-Example:
-    >>> # from policyprune.bench import analyze, PolicySpec
-    >>> # result = analyze(PolicySpec.from_policy(model), backends=["torch"])
-    >>> # result.to_json()["total_latency_ms"]["torch"]
+Usage (it times every component, seconds to minutes, so it is not run here)::
+
+    from policyprune.bench import analyze, PolicySpec
+    result = analyze(PolicySpec.from_policy(model), backends=["torch"])
+    result.to_json()["total_latency_ms"]["torch"]
 """
 
 from __future__ import annotations
@@ -134,7 +135,8 @@ class SamplerResult(Timed):
 class Analysis:
     """Everything ``analyze`` measured for one spec; :meth:`to_json` is the schema's form.
 
-    >>> # a = analyze(spec); a.total_latency_ms("onnxruntime"), a.total_basis("onnxruntime")
+    For example ``a = analyze(spec)`` then ``a.total_latency_ms("onnxruntime")`` and
+    ``a.total_basis("onnxruntime")`` (what that total sums).
     """
 
     model: str
@@ -207,7 +209,8 @@ class Analysis:
 class Comparison:
     """Original vs compressed, measured in the same process with the same settings.
 
-    >>> # compare(spec, spec.pruned("2:8").with_sampler("consistency", 4)).speedup("torch")
+    For example ``compare(spec, spec.pruned("2:8").with_sampler("consistency", 4))`` then
+    ``.speedup("torch")``.
     """
 
     original: Analysis
@@ -383,7 +386,13 @@ def analyze(
 
     GFLOPs are per sample (divided by the batch), 2 x MACs.
 
-    >>> # analyze(PRESETS["dp-t"](), "torch,onnxruntime").to_json()
+    Usage: ``analyze(PRESETS["dp-t"](), "torch,onnxruntime").to_json()`` (timing takes
+    seconds to minutes). The spec is checked before anything is measured:
+
+    >>> analyze("dp-t")  # a preset's name is not a spec: PRESETS["dp-t"]() is
+    Traceback (most recent call last):
+        ...
+    policyprune.errors.InvalidType: spec: expected a PolicySpec or an nn.Module, got str
     """
     if isinstance(spec, torch.nn.Module):
         spec = PolicySpec.from_policy(spec, example_inputs=example_inputs)
@@ -451,8 +460,14 @@ def _all_params(spec: PolicySpec) -> list[torch.nn.Parameter]:
 def compare(original: PolicySpec, compressed: PolicySpec, **kwargs: Any) -> Comparison:
     """``analyze`` both specs in this process with the same settings; see :class:`Comparison`.
 
-    >>> # c = compare(spec, spec.pruned("2:8").with_sampler("consistency", 4))
-    >>> # c.speedup("onnxruntime")
+    Usage (times both specs, so not run here):
+    ``compare(spec, spec.pruned("2:8").with_sampler("consistency", 4)).speedup("onnxruntime")``.
+    Each spec is checked as :func:`analyze` checks it:
+
+    >>> compare("dp-t", "dp-t-lowdim")
+    Traceback (most recent call last):
+        ...
+    policyprune.errors.InvalidType: spec: expected a PolicySpec or an nn.Module, got str
     """
     return Comparison(analyze(original, **kwargs), analyze(compressed, **kwargs))
 

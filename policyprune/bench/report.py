@@ -2,9 +2,11 @@
 paper's Table 1, JSON (validated against the schema) and stacked-bar plots.
 
 Example:
-    >>> # from rich.console import Console
-    >>> # Console().print(*tables(analysis))
-    >>> # write_json(analysis, "result.json"); write_plot(analysis, "result.png")
+    Sketch, not run as a doctest (needs an analyze() result)::
+
+        from rich.console import Console
+        Console().print(*tables(analysis))
+        write_json(analysis, "result.json"); write_plot(analysis, "result.png")
 """
 
 from __future__ import annotations
@@ -39,7 +41,9 @@ def _params(n: int) -> str:
 def tables(result: Analysis | Comparison) -> list[Any]:
     """Rich renderables: Table 1 per analysis, then totals (and speedups when comparing).
 
-    >>> # Console().print(*tables(analyze(spec)))
+    Sketch, not run as a doctest (needs an analyze() result)::
+
+        Console().print(*tables(analyze(spec)))
     """
     if isinstance(result, Comparison):
         return [*tables(result.original), *tables(result.compressed), speedup_table(result)]
@@ -49,7 +53,9 @@ def tables(result: Analysis | Comparison) -> list[Any]:
 def component_table(a: Analysis) -> Any:
     """Table 1 layout: a column per component; params, GFLOPs, calls, latency per backend.
 
-    >>> # Console().print(component_table(result))
+    Sketch, not run as a doctest (needs an analyze() result)::
+
+        Console().print(component_table(result))
     """
     from rich.table import Table
 
@@ -83,7 +89,9 @@ def component_table(a: Analysis) -> Any:
 def totals_table(a: Analysis) -> Any:
     """Per backend: denoiser total (per call x NFE), whole sampler measured, total, reasons.
 
-    >>> # Console().print(totals_table(result))
+    Sketch, not run as a doctest (needs an analyze() result)::
+
+        Console().print(totals_table(result))
     """
     from rich.table import Table
 
@@ -117,7 +125,9 @@ def _reasons(a: Analysis) -> list[str]:
 def speedup_table(c: Comparison) -> Any:
     """Original vs compressed totals per backend and the speedup, measured in this run.
 
-    >>> # Console().print(speedup_table(compare(spec, small)))
+    Sketch, not run as a doctest (needs an analyze() result)::
+
+        Console().print(speedup_table(compare(spec, small)))
     """
     from rich.table import Table
 
@@ -151,7 +161,9 @@ def speedup_table(c: Comparison) -> Any:
 def to_document(result: Analysis | Comparison) -> dict[str, Any]:
     """The JSON document (schema-checked).
 
-    >>> # to_document(result)["total_latency_ms"]
+    Sketch, not run as a doctest (needs an analyze() result)::
+
+        to_document(result)["total_latency_ms"]
     """
     from .schema import check
 
@@ -161,7 +173,9 @@ def to_document(result: Analysis | Comparison) -> dict[str, Any]:
 def write_json(result: Analysis | Comparison, path: str | os.PathLike) -> Path:
     """Write the schema-checked JSON document atomically; returns the path.
 
-    >>> # write_json(result, "analysis.json")
+    Sketch, not run as a doctest (needs an analyze() result)::
+
+        write_json(result, "analysis.json")
     """
     doc = to_document(result)
     with atomic_path(path, "--json path") as tmp:
@@ -195,7 +209,9 @@ def write_plot(result: Analysis | Comparison, path: str | os.PathLike) -> Path:
     """Stacked bars per backend: one segment per encoder, then the sampler, summing to the
     reported total. Backends with no measurement are drawn empty and labelled ``n/a``.
 
-    >>> # write_plot(result, "latency.png")
+    Sketch, not run as a doctest (needs an analyze() result)::
+
+        write_plot(result, "latency.png")
     """
     out = check_output_path(path, "--plot path")
     try:

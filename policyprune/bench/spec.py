@@ -88,7 +88,14 @@ class PolicySpec:
 
     Build one with :meth:`from_policy`; presets (``adapter.presets()``) return one.
 
-    >>> # spec = PolicySpec.from_policy(policy); spec.pruned("2:8").with_sampler("consistency", 4)
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> spec = PolicySpec.from_policy(TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2,
+    ...     cond_dim=4, n_layer=4, n_head=2, n_emb=16, causal_attn=True))
+    >>> spec.sampler_kind, spec.nfe
+    ('DDPMSampler', 100)
+    >>> small = spec.pruned("2:4").with_sampler("consistency", 4)
+    >>> small.name, len(small.policy.decoder.layers)
+    ('TransformerForDiffusion [2:4] [ConsistencySampler x4]', 2)
     """
 
     name: str
@@ -233,7 +240,11 @@ class PolicySpec:
     ) -> PolicySpec:
         """The same policy under another sampler / NFE.
 
-        >>> # spec.with_sampler("consistency", 4).nfe == 4
+        >>> from policyprune.adapters.dpt import TransformerForDiffusion
+        >>> spec = PolicySpec.from_policy(TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2,
+        ...     cond_dim=4, n_layer=4, n_head=2, n_emb=16, causal_attn=True))
+        >>> spec.with_sampler("consistency", 4).nfe
+        4
         """
         smp = build_sampler(self.policy, self.adapter, kind, nfe)
         label = name or f"{self.name} [{type(smp).__name__} x{smp.nfe}]"
@@ -243,7 +254,11 @@ class PolicySpec:
         """A copy with blocks physically removed by ``scheme`` (N:M), each run keeping its N
         best blocks by ``method`` scores (``"first"``: the first N). Sampler kind kept.
 
-        >>> # spec.pruned("2:8").policy has 2 decoder layers
+        >>> from policyprune.adapters.dpt import TransformerForDiffusion
+        >>> spec = PolicySpec.from_policy(TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2,
+        ...     cond_dim=4, n_layer=4, n_head=2, n_emb=16, causal_attn=True))
+        >>> len(spec.pruned("2:4").policy.decoder.layers), len(spec.policy.decoder.layers)
+        (2, 4)
         """
         from ..prune import apply_prune, selection_result
 

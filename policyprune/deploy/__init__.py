@@ -9,7 +9,10 @@ Example:
     >>> import policyprune as pp
     >>> pp.export is export  # the top-level name is this package's function
     True
-    >>> # result = pp.export(sampler, "policy.onnx"); result.parity.max_abs_err
+
+    Sketch, not run as a doctest (it exports a sampler graph, seconds)::
+
+        result = pp.export(sampler, "policy.onnx"); result.parity.max_abs_err
 """
 
 from __future__ import annotations

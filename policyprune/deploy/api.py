@@ -1,9 +1,11 @@
 """``export(sampler, path, format)``: the whole K-step sampler as one graph, parity-checked.
 
 Example:
-    >>> # from policyprune.sampling import ConsistencySampler
-    >>> # result = export(ConsistencySampler(policy, adapter, schedule, nfe=4), "dp.onnx")
-    >>> # result.parity.max_abs_err < 1e-4, result.spec.inputs[0].name
+    Sketch, not run as a doctest (it exports a sampler graph, seconds)::
+
+        from policyprune.sampling import ConsistencySampler
+        result = export(ConsistencySampler(policy, adapter, schedule, nfe=4), "dp.onnx")
+        result.parity.max_abs_err < 1e-4, result.spec.inputs[0].name
 """
 
 from __future__ import annotations
@@ -39,7 +41,9 @@ class ExportResult:
     ``parity`` is ``None`` when the format cannot run here (Core ML off macOS); ``note`` says
     why.
 
-    >>> # r = export(sampler, "dp.onnx"); r.path, r.spec.size_bytes, r.parity.max_abs_err
+    Sketch, not run as a doctest (it exports a sampler graph, seconds)::
+
+        r = export(sampler, "dp.onnx"); r.path, r.spec.size_bytes, r.parity.max_abs_err
     """
 
     path: Path
@@ -190,7 +194,14 @@ def export(
         precision: ``"fp32"`` (ONNX; Core ML option) or ``"fp16"`` (Core ML default).
         tol: max abs error allowed (default 1e-4 for FP32, 5e-2 for FP16).
 
-    >>> # export(sampler, "policy.onnx").parity.max_abs_err
+    Usage (it traces and converts, seconds, so it is not run here):
+    ``export(sampler, "policy.onnx").parity.max_abs_err``. Arguments are checked before
+    anything is traced:
+
+    >>> export(None, "policy.onnx", format="tflite")
+    Traceback (most recent call last):
+        ...
+    ValueError: format: expected one of ['onnx', 'coreml'], got 'tflite'
     """
     if format not in FORMATS:
         raise ValueError(f"format: expected one of {list(FORMATS)}, got {format!r}")

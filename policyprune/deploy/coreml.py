@@ -144,7 +144,9 @@ def export_coreml(
         batch: the fixed batch size of the package (Core ML shapes are static here).
         deployment_target: a ``coremltools.target`` name, e.g. ``"iOS16"``, ``"macOS13"``.
 
-    >>> # spec = export_coreml(SamplerGraph(sampler), "dp.mlpackage"); spec.inputs[0].dtype
+    Sketch, not run as a doctest (it converts with coremltools, seconds; prediction needs macOS)::
+
+        spec = export_coreml(SamplerGraph(sampler), "dp.mlpackage"); spec.inputs[0].dtype
     """
     if precision not in PRECISIONS:
         raise ValueError(f"precision: expected one of {list(PRECISIONS)}, got {precision!r}")
@@ -201,7 +203,9 @@ def coreml_spec(
 ) -> CoreMLSpec:
     """Read the spec of an ``.mlpackage``: I/O names and dtypes, MIL ops by type, size.
 
-    >>> # coreml_spec("sampler.mlpackage").ops["linear"]
+    Sketch, not run as a doctest (it converts with coremltools, seconds; prediction needs macOS)::
+
+        coreml_spec("sampler.mlpackage").ops["linear"]
     """
     ct = import_coremltools()
     with quiet():
@@ -236,7 +240,9 @@ def coreml_spec(
 def load_coreml(path: str | os.PathLike, compute_units: str = "ALL") -> Any:
     """A loaded ``MLModel`` for prediction (macOS only; raises elsewhere with the reason).
 
-    >>> # load_coreml("dp.mlpackage").predict(feeds)  # macOS only
+    Sketch, not run as a doctest (it converts with coremltools, seconds; prediction needs macOS)::
+
+        load_coreml("dp.mlpackage").predict(feeds)  # macOS only
     """
     reason = coreml_unavailable_reason()
     if reason is not None:

@@ -148,7 +148,9 @@ def export_onnx(
         strip_metadata: drop the exporter's per-node debug metadata (stack traces, FX node
             names): about 70 % of the file of a small unrolled sampler, unused at run time.
 
-    >>> # spec = export_onnx(SamplerGraph(sampler), "sampler.onnx"); spec.ops["MatMul"]
+    Sketch, not run as a doctest (it exports a sampler graph, seconds)::
+
+        spec = export_onnx(SamplerGraph(sampler), "sampler.onnx"); spec.ops["MatMul"]
     """
     import onnx
 
@@ -235,7 +237,9 @@ def _value_info(v: Any) -> TensorInfo:
 def onnx_spec(path: str | os.PathLike) -> OnnxSpec:
     """Read the spec of an ONNX file: I/O, ops by type (local functions included), size.
 
-    >>> # onnx_spec("sampler.onnx").ops["MatMul"]
+    Sketch, not run as a doctest (it exports a sampler graph, seconds)::
+
+        onnx_spec("sampler.onnx").ops["MatMul"]
     """
     import onnx
 
@@ -288,7 +292,9 @@ def ort_providers(device: str = "cpu") -> list[str]:
 def ort_session(path: str | os.PathLike, threads: int | None = None, device: str = "cpu") -> Any:
     """An ONNX Runtime session with all graph optimizations and ``threads`` intra-op threads.
 
-    >>> # sess = ort_session("sampler.onnx", threads=1); sess.run(None, feeds)
+    Sketch, not run as a doctest (it exports a sampler graph, seconds)::
+
+        sess = ort_session("sampler.onnx", threads=1); sess.run(None, feeds)
     """
     import onnxruntime as ort
 
@@ -320,7 +326,9 @@ def run_session(
 ) -> list[np.ndarray]:
     """``session.run`` on torch or numpy inputs.
 
-    >>> # run_session(ort_session("sampler.onnx"), graph.example_inputs(1))[0].shape
+    Sketch, not run as a doctest (it exports a sampler graph, seconds)::
+
+        run_session(ort_session("sampler.onnx"), graph.example_inputs(1))[0].shape
     """
     return session.run(list(output_names) if output_names else None, to_numpy_feeds(inputs))
 

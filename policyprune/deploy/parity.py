@@ -102,7 +102,9 @@ def check_parity(
     Draw ``i`` uses batch ``batches[i % len(batches)]``, so a dynamic batch axis is exercised
     on the same file. Inputs are seeded (``seed``) for reproducibility.
 
-    >>> # check_parity(graph, lambda feeds: run_session(session, feeds)).max_abs_err
+    Sketch, not run as a doctest (it needs an exported graph and its session)::
+
+        check_parity(graph, lambda feeds: run_session(session, feeds)).max_abs_err
     """
     if draws < 1:
         raise ValueError(f"draws: expected an integer >= 1, got {draws}")

@@ -145,7 +145,9 @@ class DenoiserGraph(GraphModule):
     ``prepared`` is the output of ``adapter.prepare_condition``: its tensor entries become the
     inputs after ``sample`` and ``t``; its static values are baked in.
 
-    >>> # g = DenoiserGraph(policy, adapter, adapter.prepare_condition(policy, ex.cond))
+    Sketch, not run as a doctest (``policy``, ``adapter`` and ``cond`` are the user's)::
+
+        g = DenoiserGraph(policy, adapter, adapter.prepare_condition(policy, ex.cond))
     """
 
     def __init__(
@@ -192,7 +194,9 @@ class PrepareGraph(GraphModule):
     Entries passed through unchanged (MDT-V keeps ``goal`` and ``state_images`` beside its
     ``context``) are not outputs: a graph may not name one tensor as both input and output.
 
-    >>> # PrepareGraph(policy, adapter, cond).output_names == ("context", ...)
+    Sketch, not run as a doctest (``policy``, ``adapter`` and ``cond`` are the user's)::
+
+        PrepareGraph(policy, adapter, cond).output_names == ("context", ...)
     """
 
     def __init__(self, policy: nn.Module, adapter: Adapter, cond: Conditioning) -> None:
@@ -268,8 +272,15 @@ class SamplerGraph(GraphModule):
         action_shape: one sample's action shape; default: the sampler's ``action_shape``
             (fixed at its construction), else the adapter's.
 
-    >>> # g = SamplerGraph(ConsistencySampler(policy, adapter, schedule, nfe=4))
-    >>> # g.input_names == ("cond", "noise", "step_noise")
+    >>> from policyprune import get_adapter
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> from policyprune.sampling import ConsistencySampler
+    >>> from policyprune.sampling.schedules import DiscreteSchedule
+    >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=1,
+    ...     n_head=2, n_emb=16, causal_attn=True)
+    >>> g = SamplerGraph(ConsistencySampler(m, get_adapter(m), DiscreteSchedule.make(100), nfe=4))
+    >>> g.input_names, g.output_names
+    (('cond', 'noise', 'step_noise'), ('action',))
     """
 
     def __init__(

@@ -276,10 +276,19 @@ class ConsistencyDistiller:
     the student is on its device and pruned: the EMA target copies it here.
 
     Example (the user's loop; see also :func:`distill`):
-        >>> # d = ConsistencyDistiller(teacher, student, DiscreteSchedule.make(100))
-        >>> # for batch in loader:
-        >>> #     opt.zero_grad(); d.loss(batch).backward(); opt.step(); d.update_target()
-        >>> # d.save("distill.safetensors", opt); actions = d.sampler(nfe=4).sample(cond)
+        >>> from policyprune.adapters.dpt import TransformerForDiffusion
+        >>> from policyprune.sampling.schedules import DiscreteSchedule
+        >>> teacher = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4,
+        ...     n_layer=2, n_head=2, n_emb=16, causal_attn=True)
+        >>> d = ConsistencyDistiller(teacher, copy.deepcopy(teacher), DiscreteSchedule.make(100))
+        >>> opt = torch.optim.Adam(d.student.parameters(), lr=1e-4)
+        >>> loader = [{"action": torch.zeros(4, 8, 2), "cond": {"cond": torch.zeros(4, 2, 4)}}]
+        >>> for batch in loader:
+        ...     opt.zero_grad(); d.loss(batch).backward(); opt.step(); mu = d.update_target()
+        >>> mu, d.sampler(nfe=4).sample({"cond": torch.zeros(1, 2, 4)}).shape  # EMA decay used
+        (0.95, torch.Size([1, 8, 2]))
+
+        ``d.save("distill.safetensors", opt)`` checkpoints it (see :meth:`save`).
     """
 
     def __init__(
@@ -563,7 +572,13 @@ class ConsistencyDistiller:
         positions; default: ``nfe`` evenly spread points of the training grid);
         ``noise_scale``: factor on the initial noise. The student's parameterization is kept.
 
-        >>> # d.sampler(nfe=4).sample({"cond": cond}); d.sampler(positions=[100, 60, 20])
+        >>> from policyprune.adapters.dpt import TransformerForDiffusion
+        >>> from policyprune.sampling.schedules import DiscreteSchedule
+        >>> teacher = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4,
+        ...     n_layer=2, n_head=2, n_emb=16, causal_attn=True)
+        >>> d = ConsistencyDistiller(teacher, copy.deepcopy(teacher), DiscreteSchedule.make(100))
+        >>> d.sampler(nfe=4).positions, d.sampler(positions=[100, 60, 20]).positions
+        ([100, 80, 50, 30], [100, 60, 20])
         """
         policy = self.target if use_target else self.student_module
         return ConsistencySampler(

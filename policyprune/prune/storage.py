@@ -103,7 +103,16 @@ def save_pruned(
     ``adapter``: the one that pruned the model, when it is not a registered family. Returns the
     directory.
 
-    >>> # save_pruned(pruned, result, "pruned-dpt")  -> pruned-dpt/{model.safetensors,prune.json}
+    >>> import tempfile
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> from policyprune import PruneConfig, finalize, insert_gates
+    >>> make = lambda: TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4,
+    ...     n_layer=2, n_head=2, n_emb=16, causal_attn=True)
+    >>> m = make(); _ = insert_gates(m, PruneConfig(scheme="1:2"))
+    >>> pruned, result = finalize(m)
+    >>> out = save_pruned(pruned, result, tempfile.mkdtemp() + "/pruned-dpt")
+    >>> sorted(p.name for p in Path(out).iterdir())
+    ['model.safetensors', 'prune.json']
     """
     from safetensors import SafetensorError
     from safetensors.torch import save
@@ -180,7 +189,17 @@ def load_pruned(
     :class:`~policyprune.errors.InvalidValue` when ``unpruned`` is not the saved architecture.
     ``adapter``: as for :func:`save_pruned`.
 
-    >>> # pruned, result = load_pruned(TransformerForDiffusion(**same_kwargs), "pruned-dpt")
+    >>> import tempfile
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> from policyprune import PruneConfig, finalize, insert_gates
+    >>> make = lambda: TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4,
+    ...     n_layer=2, n_head=2, n_emb=16, causal_attn=True)
+    >>> m = make(); _ = insert_gates(m, PruneConfig(scheme="1:2"))
+    >>> pruned, result = finalize(m)
+    >>> out = save_pruned(pruned, result, tempfile.mkdtemp() + "/pruned-dpt")
+    >>> loaded, again = load_pruned(make(), out)  # an unpruned model of the same kwargs
+    >>> again.kept == result.kept, len(loaded.decoder.layers)
+    (True, 1)
     """
     check_type("unpruned", unpruned, nn.Module, "a fresh, unpruned nn.Module")
     # reading(): repairs a killed save first, and no save swaps the folder between the reads
