@@ -20,7 +20,7 @@ SECTIONS: dict[str, list[str]] = {
         "DistillConfig", "export", "analyze",
     ],
     "policyprune.adapter": ["Adapter", "Block", "BlockGroup", "DenoiserInputs"],
-    "policyprune.prune.scheme": ["plan_scheme", "parse_runs", "keep_masks", "NMGroup"],
+    "policyprune.prune.scheme": ["plan_scheme", "parse_runs", "keep_masks", "NMRun"],
     "policyprune.prune.width": ["prune_mlp_width"],
     "policyprune.sampling.schedules": ["DiscreteSchedule", "EDMSchedule"],
     "policyprune.sampling.solvers": ["get_solver"],

@@ -85,14 +85,19 @@ def params_read(fn: Callable[[], Any], root: nn.Module) -> int:
     return sum(recorder.seen.values())
 
 
-def active_hook(obj: Any) -> Callable[[nn.Module], int | None] | None:
-    """``obj.active_parameters`` when ``obj`` (an adapter, a component) defines it.
+def __getattr__(name: str) -> Any:
+    # ``active_hook`` was unused once Adapter.active_parameters became part of the contract.
+    if name == "active_hook":
+        import warnings
 
-    >>> active_hook(object()) is None
-    True
-    """
-    hook = getattr(obj, "active_parameters", None)
-    return hook if callable(hook) else None
+        warnings.warn(
+            "policyprune.bench.params.active_hook is deprecated (unused); call "
+            "adapter.active_parameters(policy) instead",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return lambda obj: getattr(obj, "active_parameters", None)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-__all__ = ["ParamCount", "active_hook", "count_params", "params_read"]
+__all__ = ["ParamCount", "count_params", "params_read"]

@@ -40,11 +40,11 @@ _PAPER_RE = re.compile(r"^\s*[dD](\d+)\s*/\s*(\d+)\s*-\s*(\d+)\s*$")
 
 
 @dataclass(frozen=True)
-class NMGroup:
-    """One run of ``m`` consecutive blocks of block group ``group``, starting at ``start``,
-    keeping ``n`` of them.
+class NMRun:
+    """One N:M run: ``m`` consecutive blocks of block group ``group``, starting at ``start``,
+    of which ``n`` are kept (was ``NMGroup``, a name easily confused with :class:`BlockGroup`).
 
-    >>> run = NMGroup("decoder", 4, 1, 2)
+    >>> run = NMRun("decoder", 4, 1, 2)
     >>> list(run.indices), run.key, run.masks().tolist()
     ([4, 5], 'decoder[4:6]', [[1.0, 0.0], [0.0, 1.0]])
     """
@@ -131,7 +131,7 @@ def parse_runs(spec: str | Sequence[NM]) -> tuple[list[NM], bool, int | None]:
     )
 
 
-def plan_group(spec: str | Sequence[NM], group: BlockGroup) -> list[NMGroup]:
+def plan_group(spec: str | Sequence[NM], group: BlockGroup) -> list[NMRun]:
     """Tile one block group with a scheme; errors say what was given and what would tile."""
     runs, repeat, depth = parse_runs(spec)
     size = len(group)
@@ -156,14 +156,14 @@ def plan_group(spec: str | Sequence[NM], group: BlockGroup) -> list[NMGroup]:
         )
     out, start = [], 0
     for n, m in runs:
-        out.append(NMGroup(group.name, start, n, m))
+        out.append(NMRun(group.name, start, n, m))
         start += m
     return out
 
 
 def plan_scheme(
     spec: SchemeLike, groups: Sequence[BlockGroup], only: Sequence[str] | None = None
-) -> list[NMGroup]:
+) -> list[NMRun]:
     """Tile every block group (or those in ``only``, or the keys of a dict ``spec``).
 
     >>> from policyprune.adapter import Block
@@ -192,6 +192,26 @@ def plan_scheme(
     return [run for group, s in selected for run in plan_group(s, group)]
 
 
-def n_masks(run: NMGroup) -> int:
-    """C(m, n): the number of keep-masks of a run."""
+def _n_masks(run: NMRun) -> int:
     return math.comb(run.m, run.n)
+
+
+#: deprecated names -> what replaces them (removed in 0.3)
+_DEPRECATED = {
+    "NMGroup": ("NMRun", lambda: NMRun),
+    "n_masks": ("len(run.masks())", lambda: _n_masks),
+}
+
+
+def __getattr__(name: str):
+    if name in _DEPRECATED:
+        import warnings
+
+        new, get = _DEPRECATED[name]
+        warnings.warn(
+            f"policyprune.prune.scheme.{name} is deprecated; use {new}",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return get()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
