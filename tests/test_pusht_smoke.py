@@ -1,7 +1,8 @@
 """Push-T benchmark: dataset layouts, the env-side observation, the runner, and one smoke sweep.
 
 The sweep test (``slow``, ~2 min on 2 CPU cores) runs load -> train -> prune -> distill ->
-export -> evaluate end to end on a tiny model and 2 eval states.
+export -> evaluate end to end on a tiny model and 2 eval states. The data is the committed copy in
+``benchmarks/pusht/data/`` (found through ``conftest``): a missing file fails, never skips.
 """
 
 from __future__ import annotations
@@ -13,22 +14,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zarr
 
-pytest.importorskip("zarr")
-pytest.importorskip("gym_pusht")
+from conftest import PUSHT_EVAL_STATES as STATES
+from conftest import PUSHT_LOWDIM as EXPERT
+from conftest import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # benchmarks/ is run from the repository root, not installed
     sys.path.insert(0, str(ROOT))
 
-import zarr  # noqa: E402
-
 from benchmarks.pusht.env_runner import load_eval_states, run_policy  # noqa: E402
 from benchmarks.pusht.obs import KEYPOINTS_LOCAL, keypoints_from_state, load_lowdim  # noqa: E402
-
-PUSHT = ROOT.parent / "shared/datasets/pusht"
-EXPERT, STATES = PUSHT / "pusht_expert_train.zarr", PUSHT / "pusht_eval_states.json"
-need_data = pytest.mark.skipif(not EXPERT.exists(), reason="shared Push-T dataset not present")
 
 
 def human_layout_store(path: Path, n_eps: int = 3, length: int = 12) -> Path:
@@ -73,7 +69,6 @@ def test_missing_observation_key(tmp_path):
         load_lowdim(tmp_path / "x.zarr")
 
 
-@need_data
 def test_expert_store_obs_matches_formula():
     buf = load_lowdim(EXPERT)
     assert buf.data["obs"].shape == (25808, 20)
@@ -97,14 +92,25 @@ def test_bad_eval_state_files(tmp_path, content, match):
         load_eval_states(p)
 
 
-@need_data
 def test_eval_states_file():
     assert load_eval_states(STATES).shape == (50, 5)
     assert load_eval_states(STATES, "held_out").shape == (50, 5)
 
 
+def test_held_out_states_are_what_their_command_draws_and_disjoint_from_the_test_states():
+    from benchmarks.pusht.make_heldout_states import check_disjoint, main
+
+    assert main(["--check", "--file", str(STATES)]) == 0  # the generator reproduces the file
+    data = json.loads(STATES.read_text())
+    check_disjoint(data)
+    assert len({tuple(v) for v in data["held_out"]}) == 50
+    assert data["held_out_seeds"] == list(range(10000, 10050))
+    assert not set(data["held_out_seeds"]) & set(range(200))  # not a training episode's seed
+    with pytest.raises(ValueError, match="held-out states also in the test set"):
+        check_disjoint({**data, "held_out": data["held_out"][:3] + data["test"][:1]})
+
+
 # ---- env: observation and protocol ------------------------------------------------------------------
-@need_data
 def test_replayed_expert_sees_dataset_observations():
     """Open-loop replay of episode 0 through the runner: the env-side 20-D obs equals the
     dataset's (so state -> keypoints matches data/keypoint) and the episode succeeds."""
@@ -126,7 +132,7 @@ def test_replayed_expert_sees_dataset_observations():
         np.testing.assert_allclose(obs, ep["obs"][8 * k], atol=1e-2)
 
 
-@need_data
+@pytest.mark.slow
 def test_runner_protocol_batches_and_stops_at_300():
     states = load_eval_states(STATES)[:3]
     calls = []
@@ -144,7 +150,6 @@ def test_runner_protocol_batches_and_stops_at_300():
 
 # ---- the whole pipeline -------------------------------------------------------------------------------
 @pytest.mark.slow
-@need_data
 def test_smoke_sweep_end_to_end(tmp_path):
     """load -> train -> prune -> distill -> export -> evaluate, tiny (slow: ~2 min)."""
     from benchmarks.pusht.sweep import main
@@ -179,7 +184,7 @@ def test_smoke_sweep_end_to_end(tmp_path):
     assert {p: p.stat().st_mtime for p in (run / "cells").glob("*.json")} == before
 
 
-@need_data
+@pytest.mark.slow
 def test_teacher_trains_on_its_own_threads_and_restores_the_callers(tmp_path):
     import torch
 
@@ -213,6 +218,7 @@ def test_parallel_workers_keep_each_others_provenance(tmp_path):
     assert all(r["finished_at"] for r in json.loads(path.read_text())["invocations"])
 
 
+@pytest.mark.slow
 def test_cached_onnx_is_reused_only_for_the_same_weights(tmp_path):
     import torch
 
@@ -278,7 +284,6 @@ def test_open_loop_error_is_zero_for_the_reference_and_seeded():
     assert ddpm[0] == ddpm[1] and ddpm[0]["ode_px"] > 0  # stochastic, but seeded
 
 
-@need_data
 def test_stages_do_not_depend_on_the_global_rng_state(tmp_path):
     import torch
 
@@ -320,7 +325,7 @@ def test_floor_policy_and_gain_over_the_floor():
     assert not [t for t in check_targets(rows) if "floor" in t["target"]]
 
 
-@need_data
+@pytest.mark.slow
 def test_throughput_rows_are_relative_to_the_first_setting_and_restore_threads():
     import torch
 

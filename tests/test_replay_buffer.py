@@ -7,12 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import zarr
 
+from conftest import PUSHT_LOWDIM as EXPERT
 from policyprune.data import MinMaxNormalizer, ReplayBuffer, SequenceSampler, episode_split
-
-zarr = pytest.importorskip("zarr")
-
-EXPERT = Path(__file__).resolve().parents[2] / "shared/datasets/pusht/pusht_expert_train.zarr"
 
 
 def make_store(path: Path, lengths=(3, 5), keys=("action", "obs"), ends=None, meta=True) -> Path:
@@ -180,7 +178,6 @@ def test_normaliser_errors():
         MinMaxNormalizer.from_dict({"params": {}})
 
 
-@pytest.mark.skipif(not EXPERT.exists(), reason="shared Push-T dataset not present")
 def test_loads_the_expert_store_unchanged():
     buf = ReplayBuffer.load(EXPERT, keys=["state", "keypoint", "action"])
     assert buf.n_episodes == 200 and buf.n_frames == 25808
