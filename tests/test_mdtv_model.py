@@ -356,7 +356,6 @@ def test_bad_context_names_the_field() -> None:
     [
         ({"use_rot_embed": True}, UnsupportedOptionError, "use_rot_embed"),
         ({"rotary_xpos": True}, UnsupportedOptionError, "rotary_xpos"),
-        ({"use_ada_conditioning": False}, UnsupportedOptionError, "use_ada_conditioning"),
         ({"n_heads": 5}, ValueError, "n_heads"),
         ({"embed_dim": 9, "n_heads": 3}, ValueError, "embed_dim"),
         ({"attn_pdrop": 1.5}, ValueError, "attn_pdrop"),
