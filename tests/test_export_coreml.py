@@ -16,7 +16,8 @@ from policyprune.deploy.wrap import TensorCall
 from policyprune.sampling import ConsistencySampler
 from policyprune.sampling.schedules import DiscreteSchedule
 
-pytest.importorskip("coremltools")
+# coremltools is a dependency, imported by policyprune.deploy.coreml only when it converts (its
+# import takes seconds), so collecting this module stays cheap.
 
 
 def sampler(nfe):
@@ -53,6 +54,7 @@ def test_unavailable_reason_off_macos():
     assert reason and "macOS" in reason
 
 
+@pytest.mark.slow
 def test_integer_inputs_become_int32_and_path_is_checked(tmp_path):
     class Embed(torch.nn.Module):
         def __init__(self):

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import onnx
 import pytest
 import torch
 
@@ -60,6 +59,8 @@ def test_nfe4_parity_dynamic_batch_and_single_file(nfe4):
     assert result.spec.size_bytes < 2**31 and result.spec.ops.get("MatMul", 0) > 0
     # One self-contained file (no external data), valid, and the temp files are gone.
     assert sorted(p.name for p in result.path.parent.iterdir()) == ["dpt_nfe4.onnx"]
+    import onnx  # here, not at module level: its import takes ~1.5 s of test collection
+
     onnx.checker.check_model(str(result.path))
     # The batch axis is really dynamic: the same session runs batch 1 and 3 against torch.
     session = ort_session(result.path, threads=1)
@@ -80,6 +81,7 @@ def test_nfe1_parity(tmp_path):
     assert [t.name for t in result.spec.inputs] == ["cond", "noise"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sampler_cls", [DDIMSampler, DDPMSampler])
 def test_teacher_samplers_export_with_parity(tmp_path, sampler_cls):
     # Regression: an int-position schedule lookup used to trace as a data-dependent scalar
@@ -91,6 +93,8 @@ def test_teacher_samplers_export_with_parity(tmp_path, sampler_cls):
     result = export(sampler, tmp_path / "teacher.onnx", parity_draws=2)
     assert result.parity.passed and result.parity.max_abs_err <= 1e-4
     # the exporter's per-node debug metadata (stack traces) is stripped from the file
+    import onnx
+
     model = onnx.load(str(tmp_path / "teacher.onnx"))
     assert not any(len(n.metadata_props) for n in model.graph.node)
 
