@@ -1,7 +1,7 @@
 """Consistency-distillation options compared on the toy GMM policy, at equal steps (#15 item 2).
 
 Each variant distils the same teacher (benchmarks/toy/gmm_teacher.safetensors) into a same-size
-student for ``--steps`` Adam steps (batch 512, lr 2e-3 cosine, seed 0) and is scored by the mean
+student for ``--steps`` Adam steps (batch 512, lr 2e-3 cosine, ``--train-seed``, default 0) and is scored by the mean
 sliced Wasserstein distance (3 conditions x 2000 samples) of its 1/2/4-step samples to the
 teacher's DDPM-100 samples. Rows for the teacher's own samplers and a second DDPM-100 draw (the
 sampling-noise floor of the metric) come first.
@@ -35,6 +35,7 @@ VARIANTS: dict[str, dict] = {
     "epsilon": {"parameterization": "epsilon"},
     "online": {"ema_start": 0.0, "ema_end": 0.0},
     "epsilon+online": {"parameterization": "epsilon", "ema_start": 0.0, "ema_end": 0.0},
+    "epsilon+clamp0.3": {"parameterization": "epsilon", "eps_alpha_min": 0.3},
     "lognormal": {"interval_sampling": "lognormal"},
     "inverse_dt": {"loss_weighting": "inverse_dt"},
     "lognormal+inverse_dt": {"interval_sampling": "lognormal", "loss_weighting": "inverse_dt"},
@@ -52,6 +53,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=800)
     ap.add_argument("--only", nargs="+", default=None, choices=list(VARIANTS))
+    ap.add_argument("--train-seed", type=int, default=0, help="student init / data / draws")
     ap.add_argument("--out", type=Path, default=HERE / "cd_options")
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -62,6 +64,7 @@ def main() -> None:
         "command": "python benchmarks/toy/cd_options.py " + " ".join(sys.argv[1:]),
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "steps": args.steps,
+        "train_seed": args.train_seed,
         "load_avg_1m": os.getloadavg()[0],
         "metric": "mean sliced W1 over c in (0.1, 0.5, 0.9), 2000 samples, to DDPM-100",
         "teacher": {},
@@ -82,8 +85,8 @@ def main() -> None:
         if args.only and name not in args.only:
             continue
         c0 = time.process_time()
-        config = DistillConfig(skip=10, total_steps=args.steps, seed=0, **kw)
-        d = gmm.distill_student(teacher, config, args.steps)
+        config = DistillConfig(skip=10, total_steps=args.steps, seed=args.train_seed, **kw)
+        d = gmm.distill_student(teacher, config, args.steps, seed=args.train_seed)
         row = gmm.score_student(d, ref)
         if name == "baseline":
             row["positions2"] = gmm.score_samplers(
@@ -105,7 +108,8 @@ def to_markdown(out: dict) -> str:
     lines = [
         "# Toy GMM: consistency-distillation options at equal steps",
         "",
-        f"`{out['command']}` ({out['date']}, {out['steps']} steps each, load "
+        f"`{out['command']}` ({out['date']}, {out['steps']} steps each, training seed "
+        f"{out.get('train_seed', 0)}, load "
         f"{out['load_avg_1m']:.1f}). Metric: {out['metric']}; lower is better.",
         "",
         "| teacher sampler | SW |",
