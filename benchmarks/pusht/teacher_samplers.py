@@ -49,7 +49,6 @@ from .policy import ChunkPolicy, load_checkpoint, write_json
 
 HERE = Path(__file__).resolve().parent
 VENDORED_STATES = HERE / "data" / "pusht_eval_states.json"
-SHARED_STATES = Path("/work/shared/datasets/pusht/pusht_eval_states.json")
 DEFAULT_TEACHER = HERE / "runs" / "full" / "teacher"
 DEFAULT_OUT = HERE / "results" / "teacher_samplers"
 #: within this fraction of DDPM-100 counts as "as good as the stochastic sampler" (#15)
@@ -112,8 +111,8 @@ ROWS: list[Row] = _rows()
 
 
 def default_states() -> Path:
-    """The vendored eval states, else the shared copy."""
-    return VENDORED_STATES if VENDORED_STATES.is_file() else SHARED_STATES
+    """The vendored eval states (committed in ``benchmarks/pusht/data/``)."""
+    return VENDORED_STATES
 
 
 def _load(out: Path, step: int | None) -> dict[str, Any]:
