@@ -454,7 +454,8 @@ def test_fit_checkpoint_resume_matches_an_uninterrupted_run(tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize("nfe", [1, 2])
 def test_generator_sampler_exports_to_onnx_with_parity(nfe, tmp_path):
-    pytest.importorskip("onnxruntime")
+    import onnxruntime  # noqa: F401  (a core dependency)
+
     from policyprune.deploy import export
 
     d = _make(DistributionMatchingConfig(nfe=nfe), perturb_fake=False, generator_seed=3)

@@ -16,6 +16,8 @@ import warnings
 from collections import OrderedDict
 from pathlib import Path
 
+import dill  # the dev extra installs it
+import omegaconf
 import pytest
 import torch
 
@@ -24,8 +26,6 @@ from policyprune.adapters.dpt import TransformerForDiffusion
 from policyprune.adapters.dpt.checkpoint import UnsafeCheckpoint, load_checkpoint, read_workspace
 from policyprune.sampling.schedules import DiscreteSchedule
 
-dill = pytest.importorskip("dill", reason="test extra: pip install 'policyprune[test]'")
-omegaconf = pytest.importorskip("omegaconf", reason="test extra: pip install 'policyprune[test]'")
 OmegaConf = omegaconf.OmegaConf
 
 OBS_DIM, ACTION_DIM, HORIZON, TO = 5, 2, 8, 2

@@ -168,7 +168,7 @@ def test_two_groups_in_one_list_are_cut_without_shifting_each_other():
 
 
 def _tiny_dit():
-    diffusers = pytest.importorskip("diffusers", reason="diffusers (the test extra) is missing")
+    import diffusers  # the dev extra installs it
     torch.manual_seed(0)
     return diffusers.DiTTransformer2DModel(
         num_attention_heads=2, attention_head_dim=8, in_channels=4, out_channels=4,
