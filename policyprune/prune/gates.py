@@ -3,7 +3,10 @@
 For every N:M run (see :mod:`policyprune.prune.scheme`) the :class:`GateSet` holds one logit per
 keep-mask. A block's output becomes ``x + m * (block(x) - x)``: with ``m = 0`` the block is the
 identity. Gates are applied with forward hooks on the blocks the adapter names, so the user's
-model is not forked, its ``state_dict`` keys are unchanged, and :func:`remove_gates` restores it.
+model is not forked. The :class:`GateSet` is one submodule, ``policy.prune_gates``: its logits
+are in ``policy.parameters()`` (the optimizer, DDP) and in ``policy.state_dict()`` under
+``prune_gates.*`` while gates are attached; the model's own keys are unchanged, and
+:func:`remove_gates` removes the submodule and the hooks again.
 
 * training: ``F.gumbel_softmax(logits * scaling, tau, hard=True)``, one draw per sample of the
   batch and per denoiser call; straight-through, so the logits get gradients;
@@ -39,7 +42,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..adapter import Adapter, BlockGroup, DenoiserInputs, get_adapter, get_submodule
+from ..adapter import (
+    Adapter,
+    DenoiserInputs,
+    check_uniform_blocks,
+    get_adapter,
+    get_submodule,
+)
 from ..errors import (
     InvalidType,
     InvalidValue,
@@ -50,7 +59,7 @@ from ..errors import (
     check_type,
 )
 from ..inputs import check_example_inputs
-from .scheme import NMGroup, SchemeLike, parse_runs, plan_scheme
+from .scheme import NMRun, SchemeLike, parse_runs, plan_scheme
 from .scoring import METHODS, normalize_scores, score_blocks
 
 GATES_ATTR = "prune_gates"
@@ -141,18 +150,19 @@ class GateSet(nn.Module):
     """The learnable gates of one policy; attached to it as the submodule ``prune_gates``.
 
     >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> _ = torch.manual_seed(0)  # the SVD-initialised argmax below depends on the weights
     >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=4,
     ...     n_head=2, n_emb=16, causal_attn=True)
     >>> gates = insert_gates(m, PruneConfig(scheme="2:4"))
     >>> gates.step(0.5); round(gates.tau, 3)
     2.05
     >>> [mask.tolist() for mask in gates.best_masks()]  # SVD-initialised argmax
-    [[1.0, 0.0, 1.0, 0.0]]
+    [[0.0, 1.0, 1.0, 0.0]]
     """
 
     def __init__(
         self,
-        runs: Sequence[NMGroup],
+        runs: Sequence[NMRun],
         block_paths: Mapping[tuple[str, int], str],
         init_logits: Sequence[Tensor],
         config: PruneConfig,
@@ -380,7 +390,9 @@ class GateSet(nn.Module):
         denoiser = adapter.denoiser_module(policy)
         self._handles.append(denoiser.register_forward_pre_hook(self._reset_passes))
         # The tied blocks of a pruning unit (Adapter.pruning_unit) share their unit's gate.
-        members = {(g.name, b.index): b.paths for g in adapter.block_groups(policy) for b in g.blocks}
+        members = {
+            (g.name, b.index): b.paths for g in adapter.block_groups(policy) for b in g.blocks
+        }
         for i, run in enumerate(self.runs):
             for pos, idx in enumerate(run.indices):
                 path = self.block_paths[(run.group, idx)]
@@ -433,7 +445,7 @@ class GateSet(nn.Module):
 
 
 def init_logits(
-    runs: Sequence[NMGroup], paths: Mapping[tuple[str, int], str], scores: Mapping[str, float]
+    runs: Sequence[NMRun], paths: Mapping[tuple[str, int], str], scores: Mapping[str, float]
 ) -> list[Tensor]:
     """Logit of each mask = sum of the normalised scores of the blocks it keeps (per run)."""
     logits = []
@@ -442,40 +454,6 @@ def init_logits(
         p = torch.tensor(normalize_scores(scores, run_paths), dtype=torch.float64)  # (M,)
         logits.append((run.masks().double() @ p).float())  # (C,)
     return logits
-
-
-def check_uniform_blocks(policy: nn.Module, groups: Sequence[BlockGroup]) -> None:
-    """Raise naming the blocks and shapes when the blocks of one group differ in width.
-
-    A gated block is bypassed by returning its input, so every block of a group must map the
-    residual stream to itself; same-class blocks whose widths change (``Linear(32, 64)`` then
-    ``Linear(64, 64)``) cannot be gated. Parameters of the same name are compared.
-
-    >>> from policyprune.adapter import Block, BlockGroup
-    >>> m = nn.Module()
-    >>> m.blocks = nn.ModuleList([nn.Linear(8, 8), nn.Linear(8, 16)])
-    >>> g = BlockGroup("blocks", "blocks", (Block("blocks.0", 0), Block("blocks.1", 1)))
-    >>> check_uniform_blocks(m, [g])  # doctest: +ELLIPSIS
-    Traceback (most recent call last):
-    ...
-    policyprune.errors.InvalidValue: block group 'blocks': expected blocks of one width ...
-    """
-    for group in groups:
-        shapes: dict[str, dict[str, tuple[int, ...]]] = {}  # parameter name -> block -> shape
-        for block in group.blocks:
-            for name, param in get_submodule(policy, block.path).named_parameters():
-                shapes.setdefault(name, {})[block.path] = tuple(param.shape)
-        for name, by_block in shapes.items():
-            if len(set(by_block.values())) > 1:
-                listing = ", ".join(f"{path} {list(shape)}" for path, shape in by_block.items())
-                raise InvalidValue(
-                    f"block group {group.name!r}",
-                    "blocks of one width (a gated block is bypassed by returning its input, so "
-                    "each block must map the residual stream to itself)",
-                    f"parameter {name!r} shaped {listing}",
-                    "gate only the blocks of one width (PruneConfig(groups=...)) or write an "
-                    "adapter whose block_groups split the stack where the width changes",
-                )
 
 
 def _known_inputs(adapter: Adapter, policy: nn.Module) -> DenoiserInputs | None:
@@ -520,7 +498,7 @@ def insert_gates(
 
     Scores default to ``score_blocks(policy, adapter, config.score_method)``; unknown block
     paths in a given ``scores`` are an error. Blocks of one group must share their widths
-    (:func:`check_uniform_blocks`).
+    (:func:`policyprune.adapter.check_uniform_blocks`).
 
     With ``check`` (the default), gating is verified to reach the blocks: when inputs are known
     (``example_inputs``, else the adapter's own) one eval-mode forward runs now and raises if a
@@ -555,7 +533,9 @@ def insert_gates(
     groups = adapter.block_groups(policy)
     runs = plan_scheme(config.scheme, groups, config.groups)
     gated = {r.group for r in runs}
-    check_uniform_blocks(policy, [g for g in groups if g.name in gated])
+    for group in groups:  # a stack whose widths change cannot have a block bypassed
+        if group.name in gated:
+            check_uniform_blocks(policy, group, adapter)
     paths = {(g.name, b.index): b.path for g in groups for b in g.blocks}
     if scores is None:
         scores = score_blocks(
