@@ -45,7 +45,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .atomic import atomic_path
+from .atomic import atomic_path, recover
 from .errors import InvalidType, InvalidValue
 
 FORMAT = "policyprune.checkpoint/1"
@@ -206,7 +206,9 @@ def save_state(
 
 
 def _read(path: str | os.PathLike) -> tuple[Path, dict[str, Any]]:
-    path = Path(path)
+    # A save killed between its two renames leaves the new copy under a temp name: finish it
+    # first, so a reader sees the old or the new checkpoint, never none.
+    path = recover(path)
     if not path.exists():
         raise FileNotFoundError(f"checkpoint {path}: does not exist")
     if not (path / STATE).is_file() or not (path / TENSORS).is_file():

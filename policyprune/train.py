@@ -42,6 +42,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from .atomic import recover
 from .checkpoint import Stateful, load_state, read_extra, rng_state, save_state, set_rng_state
 from .errors import InvalidValue, check_int, check_real
 from .progress import step_bar
@@ -239,8 +240,10 @@ def resume_path(
             raise InvalidValue(
                 "resume", "a checkpoint path (or checkpoint= with resume=True)", True
             )
-        return Path(checkpoint) if Path(checkpoint).exists() else None
-    path = Path(resume)
+        # recover(): a save killed between its renames must not look like "no checkpoint yet"
+        found = recover(checkpoint)
+        return found if found.exists() else None
+    path = recover(resume)
     if not path.exists():
         raise FileNotFoundError(f"resume: checkpoint {path} does not exist")
     return path

@@ -149,3 +149,24 @@ def test_a_tampered_or_pickled_tensor_file_is_refused_without_running_it(tmp_pat
     (path / "state.json").write_text(json.dumps(doc))
     with pytest.raises(InvalidValue, match="readable"):
         load_state(path, {"model": model})
+
+
+def test_a_save_killed_between_its_renames_is_recovered_on_load_and_resume(tmp_path):
+    """A SIGKILL between ``X -> .old`` and ``.tmp -> X`` leaves no directory at X: loading (and
+    ``fit(resume=True)``'s lookup) must finish the swap and read the new save, not start fresh."""
+    from policyprune import atomic
+    from policyprune.train import resume_path
+
+    old_model, new_model = torch.nn.Linear(2, 2), torch.nn.Linear(2, 2)
+    final = tmp_path / "ckpt"
+    save_state(final, {"model": old_model}, extra={"step": 1})
+    save_state(tmp_path / "new", {"model": new_model}, extra={"step": 2})
+    token = f"{atomic._HOST}-999999999-abcdef"  # a pid no process has: a dead writer
+    final.rename(atomic._temp_name(final, token, "old"))
+    (tmp_path / "new").rename(atomic._temp_name(final, token, "tmp"))
+    assert not final.exists()
+    assert resume_path(True, final) == final  # recovered, not "no checkpoint yet"
+    restored = torch.nn.Linear(2, 2)
+    assert load_state(final, {"model": restored})["step"] == 2
+    assert torch.equal(restored.weight, new_model.weight)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"]
