@@ -17,15 +17,26 @@ SECTIONS: dict[str, list[str]] = {
         "get_adapter", "register_adapter", "available_adapters", "score_blocks", "PruneConfig",
         "insert_gates", "remove_gates", "GateSet", "finalize", "PruneResult", "selection_result",
         "apply_prune", "save_pruned", "load_pruned", "prune_and_finetune", "ConsistencyDistiller",
-        "DistillConfig", "export", "analyze",
+        "DistillConfig", "DistributionMatchingDistiller", "DistributionMatchingConfig", "fit",
+        "GenericAdapter", "with_example_inputs", "load_diffusion_policy", "export", "analyze",
     ],
     "policyprune.adapter": ["Adapter", "Block", "BlockGroup", "DenoiserInputs"],
     "policyprune.prune.scheme": ["plan_scheme", "parse_runs", "keep_masks", "NMRun"],
     "policyprune.prune.width": ["prune_mlp_width"],
     "policyprune.sampling.schedules": ["DiscreteSchedule", "EDMSchedule"],
     "policyprune.sampling.solvers": ["get_solver"],
-    "policyprune.sampling": ["ConsistencySampler", "DDIMSampler", "DDPMSampler", "EDMSampler"],
+    "policyprune.sampling": [
+        "ConsistencySampler", "DDIMSampler", "DDPMSampler", "DPMSolverSampler", "EDMSampler",
+    ],
+    "policyprune.sampling.registry": ["build_sampler", "sampler_kind"],
     "policyprune.distill": ["distill"],
+    "policyprune.train": ["fit", "BatchStream", "NonFiniteError"],
+    "policyprune.checkpoint": ["save_state", "load_state"],
+    "policyprune.errors": [
+        "InvalidValue", "InvalidType", "CorruptArtifact", "WriteFailed", "check_real",
+        "check_int", "check_choice",
+    ],
+    "policyprune.atomic": ["atomic_path", "atomic_dir", "recover", "verify_manifest"],
     "policyprune.bench": ["PolicySpec", "compare"],
 }
 

@@ -52,6 +52,10 @@ _LAZY = {
     "analyze": "policyprune.bench",
     "prune_and_finetune": "policyprune.prune.finetune",
     "load_diffusion_policy": "policyprune.adapters.dpt.checkpoint",
+    "DistributionMatchingConfig": "policyprune.distill",
+    "fit": "policyprune.train",
+    "GenericAdapter": "policyprune.generic",
+    "with_example_inputs": "policyprune.inputs",
 }
 
 

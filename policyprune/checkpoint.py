@@ -180,6 +180,12 @@ def save_state(
     global random states to the checkpoint directory ``path``, atomically; returns the path.
 
     The parent directory is created when missing (a run folder that does not exist yet).
+
+    >>> import tempfile, torch
+    >>> model = torch.nn.Linear(2, 2)
+    >>> path = save_state(tempfile.mkdtemp() + "/ckpt", {"model": model}, extra={"step": 3})
+    >>> sorted(p.name for p in path.iterdir())
+    ['state.json', 'tensors.safetensors']
     """
     from safetensors.torch import save_file
 
@@ -270,6 +276,12 @@ def load_state(
     Every name in ``objects`` must be in the checkpoint; with ``strict`` the checkpoint may hold
     no other. The random states are restored last (with ``rng``, when saved), so what an
     object's ``load_state_dict`` draws while restoring does not leak into the run.
+
+    >>> import tempfile, torch
+    >>> a, b = torch.nn.Linear(2, 2), torch.nn.Linear(2, 2)
+    >>> path = save_state(tempfile.mkdtemp() + "/ckpt", {"model": a}, extra={"step": 3})
+    >>> load_state(path, {"model": b})["step"], torch.equal(a.weight, b.weight)
+    (3, True)
     """
     from safetensors import SafetensorError, safe_open
 

@@ -55,7 +55,12 @@ class ValidationError(Exception):
 
 
 class InvalidValue(ValidationError, ValueError):
-    """A value of the right type but outside what is accepted (range, choice, finiteness)."""
+    """A value of the right type but outside what is accepted (range, choice, finiteness).
+
+    >>> err = InvalidValue("tau", "a finite float > 0", "inf")
+    >>> str(err), err.field, isinstance(err, ValueError)
+    ('tau: expected a finite float > 0, got inf', 'tau', True)
+    """
 
     def __init__(
         self,
@@ -70,7 +75,12 @@ class InvalidValue(ValidationError, ValueError):
 
 
 class InvalidType(ValidationError, TypeError):
-    """A value of the wrong type (a string where a number belongs, a config in the wrong slot)."""
+    """A value of the wrong type (a string where a number belongs, a config in the wrong slot).
+
+    >>> err = InvalidType("gate_lr_mult", "a finite float", "str '10'")
+    >>> str(err), isinstance(err, TypeError)
+    ("gate_lr_mult: expected a finite float, got str '10'", True)
+    """
 
     def __init__(
         self,

@@ -307,6 +307,16 @@ def fit(
         stop: ``stop(steps_done) -> True`` ends the run early (checkpointed).
         device: batches are moved there (``None``: as they come).
         fields: extra progress-bar values, ``name -> callable`` read after each step.
+
+    >>> import itertools, torch
+    >>> _ = torch.manual_seed(0)
+    >>> model = torch.nn.Linear(1, 1)
+    >>> data = [(torch.tensor([[x]]), torch.tensor([[2.0 * x]])) for x in (1.0, 2.0, 3.0)]
+    >>> mse = lambda b: (model(b[0]) - b[1]).pow(2).mean()
+    >>> losses = fit(model, mse, itertools.cycle(data), torch.optim.SGD(model.parameters(), 0.05),
+    ...              200, progress=False)
+    >>> len(losses), losses[-1] < 1e-3 < losses[0]
+    (200, True)
     """
     steps = int(check_int("steps", steps, low=0))  # type: ignore[arg-type]
     clip = check_real("clip_grad_norm", clip_grad_norm, low=0, low_open=True, optional=True)

@@ -541,6 +541,15 @@ def load_checkpoint(path: str | os.PathLike, ema: bool = True) -> DiffusionPolic
     U-Net policy ("depth pruning needs a transformer denoiser; found ConditionalUnet1D"), an
     image policy, or weights that do not fit the config; :class:`UnsafeCheckpoint` for a
     pickle that references any global outside the allow-list. Unknown config fields warn.
+
+    >>> import pathlib, tempfile
+    >>> path = pathlib.Path(tempfile.mkdtemp()) / "latest.ckpt"
+    >>> _ = path.write_bytes(b"not a zip")
+    >>> try:
+    ...     load_checkpoint(path)
+    ... except ValueError as err:
+    ...     print(str(err).split(": ")[-1])
+    not a zip archive (a legacy torch.save file or something else)
     """
     if not isinstance(ema, bool):
         raise InvalidType("ema", "a bool", type(ema).__name__)

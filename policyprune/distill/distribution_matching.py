@@ -395,6 +395,14 @@ class DistributionMatchingDistiller:
         for batch in loader:
             opt.zero_grad(set_to_none=True); d.loss(batch).backward(); opt.step()
         d.save("runs/dmd", opt); actions = d.sampler().sample(cond)
+
+    >>> import copy
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> from policyprune.sampling.schedules import DiscreteSchedule
+    >>> t = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=2,
+    ...     n_head=2, n_emb=16, causal_attn=True)
+    >>> DistributionMatchingDistiller(t, copy.deepcopy(t), DiscreteSchedule.make(100)).sampler().nfe
+    1
     """
 
     def __init__(
