@@ -34,6 +34,7 @@ from policyprune.distill import (
     DistributionMatchingDistiller,
 )
 from policyprune.sampling import DDPMSampler
+from policyprune.train import fit
 
 CONDITIONS = (0.1, 0.5, 0.9)
 N = 2000
@@ -56,17 +57,12 @@ def _metrics(sample, refs) -> dict[str, float]:
 
 
 def _train(loss_of, opt, steps, lrs=None, after=None) -> float:
-    gen = torch.Generator().manual_seed(123)
+    """``steps`` optimizer steps through the library's loop; returns the wall seconds."""
+    params = [p for group in opt.param_groups for p in group["params"]]
+    batches = gmm.policy_batches(256, torch.Generator().manual_seed(123))
+    hooks = [] if after is None else [lambda _: after()]
     t0 = time.perf_counter()
-    for _ in range(steps):
-        c = torch.rand(256, 1, generator=gen)
-        opt.zero_grad(set_to_none=True)
-        loss_of({"action": gmm.sample_actions(c, gen), "cond": {"c": c}}).backward()
-        opt.step()
-        if lrs is not None:
-            lrs.step()
-        if after is not None:
-            after()
+    fit(params, loss_of, batches, opt, steps, lr_scheduler=lrs, after_step=hooks, progress=False)
     return time.perf_counter() - t0
 
 

@@ -24,6 +24,7 @@ Example:
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -104,24 +105,31 @@ def train_teacher(
     steps: int, batch: int, lr: float, seed: int, width: int, depth: int, log_every: int = 0
 ) -> GMMDenoiser:
     """DDPM epsilon training (uniform timesteps, Adam, cosine learning rate)."""
+    from policyprune.train import fit
+
     sched = schedule()
     gen = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
     model = GMMDenoiser(width, depth)
     opt = torch.optim.Adam(model.parameters(), lr)
     lrs = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
-    for i in range(steps):
-        c = torch.rand(batch, 1, generator=gen)  # (B, 1)
-        x0 = sample_actions(c, gen)  # (B, 2)
-        n = torch.randint(1, sched.num_steps + 1, (batch,), generator=gen)  # positions
-        eps = torch.randn(batch, 2, generator=gen)  # (B, 2)
-        loss = (model(sched.add_noise(x0, eps, n), sched.t_model(n), c) - eps).pow(2).mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        lrs.step()
-        if log_every and i % log_every == 0:
-            print(f"step {i}: loss {loss.item():.4f}", flush=True)
+
+    def batches() -> Iterator[tuple[Tensor, Tensor, Tensor, Tensor]]:
+        while True:
+            c = torch.rand(batch, 1, generator=gen)  # (B, 1)
+            x0 = sample_actions(c, gen)  # (B, 2)
+            n = torch.randint(1, sched.num_steps + 1, (batch,), generator=gen)  # positions
+            yield c, x0, n, torch.randn(batch, 2, generator=gen)  # eps (B, 2)
+
+    def loss_fn(b: tuple[Tensor, Tensor, Tensor, Tensor]) -> Tensor:
+        c, x0, n, eps = b
+        return (model(sched.add_noise(x0, eps, n), sched.t_model(n), c) - eps).pow(2).mean()
+
+    def log(step: int, loss: float) -> None:
+        if log_every and (step - 1) % log_every == 0:
+            print(f"step {step - 1}: loss {loss:.4f}", flush=True)
+
+    fit(model, loss_fn, batches(), opt, steps, lr_scheduler=lrs, callbacks=[log], progress=False)
     return model.eval()
 
 
@@ -161,6 +169,14 @@ def in_mode(x: Tensor, radius: float = 3 * STD) -> float:
 CONDITIONS = (0.1, 0.5, 0.9)
 
 
+def policy_batches(batch: int, gen: torch.Generator) -> Iterator[dict[str, Any]]:
+    """Endless distillation batches ``{"action": (B, 2), "cond": {"c": (B, 1)}}`` drawn from the
+    exact policy with ``gen``."""
+    while True:
+        c = torch.rand(batch, 1, generator=gen)  # (B, 1)
+        yield {"action": sample_actions(c, gen), "cond": {"c": c}}
+
+
 def distill_student(
     teacher: GMMDenoiser,
     config: Any,
@@ -174,21 +190,23 @@ def distill_student(
     import copy
 
     from policyprune.distill import ConsistencyDistiller
+    from policyprune.train import fit
 
     torch.manual_seed(seed)
     student = copy.deepcopy(teacher).train()
     d = ConsistencyDistiller(teacher, student, schedule(), GMMAdapter(), config)
     opt = torch.optim.Adam(student.parameters(), lr=lr)
     lrs = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
-    gen = torch.Generator().manual_seed(123 + seed)
-    for _ in range(steps):
-        c = torch.rand(batch, 1, generator=gen)  # (B, 1)
-        loss = d.loss({"action": sample_actions(c, gen), "cond": {"c": c}})
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        lrs.step()
-        d.update_target()
+    fit(
+        student,
+        d.loss,
+        policy_batches(batch, torch.Generator().manual_seed(123 + seed)),
+        opt,
+        steps,
+        lr_scheduler=lrs,
+        after_step=[lambda _: d.update_target()],
+        progress=False,
+    )
     return d
 
 
