@@ -142,9 +142,10 @@ def test_default_draw_is_uniform_and_unchanged(toy):
     _, _, n, _, _ = d._draw(_batch(gmm, 64, 0))
     # the same generator stream as before the option existed: randint over the intervals
     g = torch.Generator()
-    from policyprune.distill.consistency import _mix_seed
+    from policyprune.distill.common import mix_seed
+    from policyprune.distill.consistency import SEED_MULTIPLIERS
 
-    g.manual_seed(_mix_seed(0, 0, 0))
+    g.manual_seed(mix_seed(0, 0, 0, SEED_MULTIPLIERS))
     assert torch.equal(n, torch.randint(0, 10, (64,), generator=g) * 10)
 
 

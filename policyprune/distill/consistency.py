@@ -56,12 +56,11 @@ Example:
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import math
 import os
 import warnings
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
 import torch
@@ -75,21 +74,10 @@ from ..sampling import ConsistencySampler, check_kinds
 from ..sampling.schedules import Schedule
 from ..sampling.solvers import get_solver, guided
 from ..train import UNSET, fit, resume_path
+from .common import eval_mode, mix_seed, rank, unwrap
 from .config import DistillConfig
 
 FORMAT = "policyprune.distill/1"
-
-
-def unwrap(module: nn.Module) -> nn.Module:
-    """The module inside a ``DistributedDataParallel`` / ``DataParallel`` wrapper (or itself).
-
-    >>> m = nn.Linear(1, 1)
-    >>> unwrap(m) is m
-    True
-    """
-    if isinstance(module, (nn.parallel.DistributedDataParallel, nn.DataParallel)):
-        return module.module
-    return module
 
 
 class _ForwardThrough:
@@ -112,27 +100,8 @@ class _ForwardThrough:
         return self._wrapper(*args, **kwargs)
 
 
-@contextlib.contextmanager
-def _eval_mode(module: nn.Module) -> Iterator[None]:
-    was = module.training
-    module.eval()
-    try:
-        yield
-    finally:
-        module.train(was)
-
-
-def _rank() -> int:
-    dist = torch.distributed
-    return dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
-
-
-def _mix_seed(seed: int, rank: int, count: int) -> int:
-    # Distinct streams per (seed, rank, call): resumable from the call count alone.
-    h = (seed * 0x9E3779B97F4A7C15 + rank * 0xBF58476D1CE4E5B9 + count * 0x94D049BB133111EB) % (
-        1 << 64
-    )
-    return h % (1 << 63)
+#: ConsistencyDistiller's odd multipliers of :func:`~policyprune.distill.common.mix_seed`
+SEED_MULTIPLIERS = (0x9E3779B97F4A7C15, 0xBF58476D1CE4E5B9, 0x94D049BB133111EB)
 
 
 def noise_levels(schedule: Schedule, positions: list[int]) -> list[float]:
@@ -231,7 +200,7 @@ def check_same_io(adapter: Adapter, teacher: nn.Module, student: nn.Module) -> N
                 str(tuple(shapes[1])),
                 hint,
             )
-        with _eval_mode(student):
+        with eval_mode(student):
             try:
                 out = adapter.denoise(
                     student,
@@ -454,7 +423,7 @@ class ConsistencyDistiller:
         gen = self._generators.get(device)
         if gen is None:
             gen = self._generators[device] = torch.Generator(device=device)
-        gen.manual_seed(_mix_seed(self.config.seed, _rank(), self.draws))
+        gen.manual_seed(mix_seed(self.config.seed, rank(), self.draws, SEED_MULTIPLIERS))
         self.draws += 1
         return gen
 
@@ -467,7 +436,7 @@ class ConsistencyDistiller:
         x0, cond, n, n_up, x_up = self._draw(batch)
         pred = self.consistency(self.student, x_up, n_up, cond, "student")  # (B, ...)
         with torch.no_grad():
-            with _eval_mode(self.teacher):
+            with eval_mode(self.teacher):
                 x_hat = self.solver.solve(
                     self._teacher_denoiser(cond), self.schedule, x_up, self._teacher_path(n, n_up)
                 )  # (B, ...)

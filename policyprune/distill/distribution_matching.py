@@ -67,7 +67,7 @@ import dataclasses
 import math
 import os
 import warnings
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -87,6 +87,7 @@ from ..errors import (
 from ..sampling.samplers import DDIMSampler, EDMSampler, Sampler, check_kinds
 from ..sampling.schedules import DiscreteSchedule, EDMSchedule, Schedule
 from ..sampling.solvers import guided
+from .common import eval_mode, mix_seed, rank, world_size
 from .config import DistillConfig
 
 FORMAT = "policyprune.distribution_matching/1"
@@ -233,33 +234,9 @@ class DistributionMatchingConfig:
 
 
 # ---- helpers ---------------------------------------------------------------------------------
-@contextlib.contextmanager
-def _eval_mode(module: nn.Module) -> Iterator[None]:
-    was = module.training
-    module.eval()
-    try:
-        yield
-    finally:
-        module.train(was)
-
-
-def _rank() -> int:
-    dist = torch.distributed
-    return dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
-
-
-def _world() -> int:
-    dist = torch.distributed
-    return dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
-
-
-def _mix_seed(seed: int, rank: int, count: int) -> int:
-    # Distinct streams per (seed, rank, call): resumable from the call count alone. The odd
-    # multipliers differ from ConsistencyDistiller's on purpose: no shared streams.
-    h = (seed * 0xD1B54A32D192ED03 + rank * 0xABC98388FB8FAC03 + count * 0x8CB92BA72F3D8DD7) % (
-        1 << 64
-    )
-    return h % (1 << 63)
+#: the odd multipliers of :func:`~policyprune.distill.common.mix_seed`; they differ from
+#: ConsistencyDistiller's on purpose: no shared streams.
+SEED_MULTIPLIERS = (0xD1B54A32D192ED03, 0xABC98388FB8FAC03, 0x8CB92BA72F3D8DD7)
 
 
 class _ClampStraightThrough(torch.autograd.Function):
@@ -447,7 +424,7 @@ class DistributionMatchingDistiller:
                 "a plain nn.Module (DDP is not supported yet)",
                 type(generator).__name__,
             )
-        if _world() > 1:
+        if world_size() > 1:
             raise NotImplementedError(
                 "DistributionMatchingDistiller: single process only for now (the fake network's "
                 "gradients would not be all-reduced across ranks)"
@@ -574,7 +551,7 @@ class DistributionMatchingDistiller:
         gen = self._generators.get(device)
         if gen is None:
             gen = self._generators[device] = torch.Generator(device=device)
-        gen.manual_seed(_mix_seed(self.config.seed, _rank(), self.draws))
+        gen.manual_seed(mix_seed(self.config.seed, rank(), self.draws, SEED_MULTIPLIERS))
         return gen
 
     def generate(
@@ -649,9 +626,9 @@ class DistributionMatchingDistiller:
         with torch.no_grad():
             x = x.detach()
             x_t = self.schedule.add_noise(x, eps, n)  # (B, *A)
-            with _eval_mode(self.teacher):
+            with eval_mode(self.teacher):
                 x0_real = self._x0(self._teacher_denoiser(cond)(x_t, n), x_t, n)
-            with _eval_mode(self.fake):
+            with eval_mode(self.fake):
                 x0_fake = self._x0(self._denoiser(self.fake, cond, "fake")(x_t, n), x_t, n)
             if self.config.weighting == "dmd":
                 dims = tuple(range(1, x.ndim))
@@ -689,7 +666,7 @@ class DistributionMatchingDistiller:
             ode: Sampler = DDIMSampler(self.teacher, self.adapter, self.schedule, nfe)
         else:
             ode = EDMSampler(self.teacher, self.adapter, self.schedule, nfe, solver="euler")
-        with torch.no_grad(), _eval_mode(self.teacher):
+        with torch.no_grad(), eval_mode(self.teacher):
             return ode(z, cond)
 
     # ---- state -------------------------------------------------------------------------------
