@@ -48,10 +48,19 @@ class ValidationError(Exception):
     expected: str
     got: Any
 
-    def _init(self, field: str, expected: str, got: Any, hint: str | None, message: str | None):
+    def __init__(
+        self,
+        field: str,
+        expected: str,
+        got: Any,
+        hint: str | None = None,
+        *,
+        message: str | None = None,
+    ) -> None:
         self.field, self.expected, self.got = field, expected, got
         text = message or f"{field}: expected {expected}, got {got}"
-        return text + (f"; {hint}" if hint else "")
+        # the next class in the MRO: ValueError / TypeError of the concrete subclass
+        super().__init__(text + (f"; {hint}" if hint else ""))
 
 
 class InvalidValue(ValidationError, ValueError):
@@ -62,17 +71,6 @@ class InvalidValue(ValidationError, ValueError):
     ('tau: expected a finite float > 0, got inf', 'tau', True)
     """
 
-    def __init__(
-        self,
-        field: str,
-        expected: str,
-        got: Any,
-        hint: str | None = None,
-        *,
-        message: str | None = None,
-    ) -> None:
-        ValueError.__init__(self, self._init(field, expected, got, hint, message))
-
 
 class InvalidType(ValidationError, TypeError):
     """A value of the wrong type (a string where a number belongs, a config in the wrong slot).
@@ -81,17 +79,6 @@ class InvalidType(ValidationError, TypeError):
     >>> str(err), isinstance(err, TypeError)
     ("gate_lr_mult: expected a finite float, got str '10'", True)
     """
-
-    def __init__(
-        self,
-        field: str,
-        expected: str,
-        got: Any,
-        hint: str | None = None,
-        *,
-        message: str | None = None,
-    ) -> None:
-        TypeError.__init__(self, self._init(field, expected, got, hint, message))
 
 
 class CorruptArtifact(ValidationError, ValueError):
