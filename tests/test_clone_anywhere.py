@@ -39,7 +39,13 @@ DATA_TESTS = [
     "tests/test_replay_buffer.py",
     "tests/test_pusht_smoke.py",
 ]
-NOT_DATA = "not torch_export and not test_export"
+# The three heaviest Push-T tests (an ONNX re-export, throughput timing, a teacher run) read the
+# data through the same conftest constants as the smoke sweep kept here; the parent suite runs
+# them on the same vendored files, so the clone skips their cost.
+NOT_DATA = (
+    "not torch_export and not test_export and not cached_onnx and not throughput_rows"
+    " and not teacher_trains_on_its_own_threads"
+)
 
 
 def _git(*args: str, cwd: Path) -> str:
