@@ -1,8 +1,11 @@
 """SIGKILL during alternating saves of two pruned models into one directory (issue #17 item 1).
 
 A server process imports torch once and builds both models; for every round it forks a worker
-that saves A, B, A, B, ... (odd rounds B first) into the same directory until the test SIGKILLs it at a random
-moment. After each kill: ``load_pruned`` returns exactly A or exactly B (weights and ``kept``
+that saves A, B, A, B, ... into the same directory until it is SIGKILLed. Half the rounds kill at a
+random moment (wall clock: the test kills the worker); the other half kill deterministically at the
+k-th filesystem call of the saves (the worker kills itself just before ``os.open``/``os.fsync``/
+``os.replace``/``os.mkdir`` number k, k drawn over two saves), so that kills inside a save do not
+depend on how fast the machine is. After each kill: ``load_pruned`` returns exactly A or exactly B (weights and ``kept``
 together, never mixed), and after the next save nothing but the directory is left beside it.
 
 ``POLICYPRUNE_KILLS`` sets the number of kills (default 30; the issue's 100 with
@@ -46,10 +49,25 @@ def model(seed, keep):
 pair = [model(1, [0, 2]), model(2, [1, 3])]
 target = sys.argv[1]
 print("ready", flush=True)
+def die_at(k):
+    # SIGKILL this process just before its k-th filesystem call (a deterministic point in a save)
+    count = [0]
+    for name in ("open", "fsync", "replace", "mkdir"):
+        real = getattr(os, name)
+        def call(*args, _real=real, **kwargs):
+            count[0] += 1
+            if count[0] == k:
+                os.kill(os.getpid(), 9)
+            return _real(*args, **kwargs)
+        setattr(os, name, call)
+
 for line in sys.stdin:
+    first, k = map(int, line.split())
     pid = os.fork()
     if pid == 0:  # the worker: save A, B, A, ... (or B, A, ...) until killed
-        i = int(line)
+        i = first
+        if k:
+            die_at(k)
         while True:
             pp.save_pruned(*pair[i % 2], target)
             i += 1
@@ -82,16 +100,20 @@ def test_random_sigkills_leave_old_or_new_never_mixed(tmp_path):
     try:
         assert server.stdout.readline().strip() == "ready"
         for kill in range(KILLS):
-            server.stdin.write(f"{kill % 2}\n")  # which of the two it saves first
+            # even rounds: the worker dies at its k-th filesystem call (a save has ~13, so k
+            # lands anywhere in the second or third save); odd rounds: the test kills it at a
+            # random moment. Round 0 lets the first save complete so there is an old one.
+            timed = kill % 2 == 1
+            k = 0 if timed else rng.randint(14, 40)
+            server.stdin.write(f"{(kill // 2) % 2} {k}\n")  # which of the two it saves first
             server.stdin.flush()
             worker = int(server.stdout.readline())
-            # wait for the first save, then kill at a random point of the following ones
-            while not target.exists() and kill == 0:
-                time.sleep(0.01)
-            time.sleep(rng.uniform(0.0, 0.6))  # a save takes ~0.1-0.2 s here
-            os.kill(worker, signal.SIGKILL)
+            if timed:
+                time.sleep(rng.uniform(0.0, 0.6))  # a save takes ~0.02-0.2 s
+                os.kill(worker, signal.SIGKILL)
             assert server.stdout.readline().strip() == "reaped"
-            interrupted += any(p.name != "pruned" for p in tmp_path.iterdir())
+            # counted on the deterministic rounds only, so the check does not depend on speed
+            interrupted += not timed and any(p.name != "pruned" for p in tmp_path.iterdir())
 
             loaded, result = pp.load_pruned(tiny_dpt(4, seed=99), target)
             state = loaded.state_dict()
@@ -111,7 +133,8 @@ def test_random_sigkills_leave_old_or_new_never_mixed(tmp_path):
         server.stdin.close()
         server.kill()
         server.wait()
-    print(f"{KILLS} kills: A {seen[0]}, B {seen[1]}, {interrupted} during a save")  # with -s
+    print(f"{KILLS} kills: A {seen[0]}, B {seen[1]}, {interrupted} of the filesystem-call kills during a save")  # with -s
     assert sum(seen) == KILLS
     assert min(seen) > 0, f"all kills found the same save ({seen}): the kills were not random"
-    assert interrupted > KILLS // 3, f"only {interrupted} kills hit a save in progress"
+    # the deterministic kills before a save's final os.replace leave its temporary behind
+    assert interrupted > KILLS // 6, f"only {interrupted} kills hit a save in progress"
