@@ -600,3 +600,22 @@ def test_update_lock_is_exclusive_across_processes_and_reentrant(tmp_path):
     waited = float(child.stdout.readline())
     assert child.wait(timeout=60) == 0
     assert waited > 0.5, f"the second process got the lock after {waited} s, while it was held"
+
+
+@pytest.mark.parametrize("prefix", [b"\x80", b"PK"])
+def test_safetensors_whose_header_size_starts_like_a_pickle_or_zip_still_loads(prefix):
+    """Regression: a header of 0x80 (128 + 256 k) bytes starts the file with the pickle marker,
+    and was refused as "a pickle / torch.save file" (met on a real D4 stage: 1 file in 32)."""
+    from safetensors.torch import save
+
+    from policyprune.prune.storage import _read_weights
+
+    tensors = {"w": torch.arange(6.0).reshape(2, 3)}
+    for pad in range(0, 20000, 8):  # "PK" as a size is 0x4B50 = 19280 bytes of header
+        blob = save(tensors, metadata={"pad": "x" * pad})
+        if blob.startswith(prefix):
+            break
+    else:
+        pytest.fail("no padding gives that first byte")
+    state, meta = _read_weights(Path("model.safetensors"), blob)
+    assert torch.equal(state["w"], tensors["w"]) and meta == {"pad": "x" * pad}

@@ -156,7 +156,9 @@ def _read_weights(path: Path, blob: bytes) -> tuple[dict[str, Tensor], dict[str,
     from safetensors import SafetensorError
     from safetensors.torch import load
 
-    if blob[:2] == b"PK" or blob[:1] == b"\x80":
+    # A safetensors file is an 8-byte little-endian header size, then the JSON header ("{").
+    # Only a file that is not one is classified: its size's low byte may well be 0x80 or "P".
+    if blob[8:9] != b"{" and (blob[:2] == b"PK" or blob[:1] == b"\x80"):
         # torch.save writes a zip (PK...) or a raw pickle (0x80 <protocol>): never unpickled here.
         raise CorruptArtifact(
             path,
