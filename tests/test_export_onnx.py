@@ -122,6 +122,25 @@ def test_parity_failure_raises_and_leaves_no_file(tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_graph_that_onnx_runtime_cannot_load_is_an_export_error_and_leaves_no_file(
+    tmp_path, monkeypatch
+):
+    # diffusers' PixArt meets this for real (tests/test_generic_end_to_end.py, slow): the graph
+    # converts, ORT refuses it at load; its pybind error must not escape unexplained
+    from policyprune.deploy import api
+
+    class Fail(RuntimeError):  # stands in for onnxruntime's pybind ``Fail``
+        pass
+
+    def refuse(path, threads=None, device="cpu"):
+        raise Fail("[ONNXRuntimeError] : 1 : FAIL : ShapeInferenceError")
+
+    monkeypatch.setattr(api, "ort_session", refuse)
+    with pytest.raises(ExportError, match=r"does not load in ONNX Runtime \(Fail: .*Shape"):
+        export(consistency(tiny_dpt(1), 1), tmp_path / "x.onnx", parity_draws=1)
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_failed_export_leaves_no_file(tmp_path):
     class DataDependent(torch.nn.Module):
         def forward(self, x):

@@ -144,7 +144,7 @@ class PixArtPolicy(nn.Module):
 
 @pytest.mark.slow  # importing diffusers and tracing PixArt take tens of seconds here
 def test_diffusers_pixart_reaches_the_nfe4_sampler_and_its_onnx_export_fails(tmp_path):
-    from onnxruntime.capi.onnxruntime_pybind11_state import Fail
+    from policyprune.deploy import ExportError
 
     torch.manual_seed(0)
     model = PixArtPolicy()
@@ -178,11 +178,11 @@ def test_diffusers_pixart_reaches_the_nfe4_sampler_and_its_onnx_export_fails(tmp
     assert actions.shape == (2, 4, 8, 8) and torch.isfinite(actions).all()
 
     # Observed with torch 2.13 / diffusers 0.43.0 / onnxruntime here: torch.export and the ONNX
-    # conversion go through, the exported graph does not load in ONNX Runtime, and the raw ORT
-    # error escapes export() unwrapped:
+    # conversion go through, the exported graph does not load in ONNX Runtime; export() says so
+    # in an ExportError that carries ORT's own message:
     # "[ONNXRuntimeError] : 1 : FAIL : Load model from .../.s.<tmp>.onnx failed:Node
     #  (node_squeeze) Op (Squeeze) [ShapeInferenceError] Dimension of input 1 must be 1
     #  instead of 16"
-    with pytest.raises(Fail, match="ShapeInferenceError"):
+    with pytest.raises(ExportError, match="does not load in ONNX Runtime.*ShapeInferenceError"):
         pp.export(sampler, tmp_path / "s.onnx", example_inputs=inp, parity_draws=1)
     assert not (tmp_path / "s.onnx").exists()  # atomic: no half-written file

@@ -25,7 +25,7 @@ from ..atomic import atomic_path, check_output_path
 from ..errors import InvalidValue
 from ..inputs import EXAMPLE_INPUTS_HINT, check_example_inputs
 from .coreml import CoreMLSpec, coreml_unavailable_reason, export_coreml, load_coreml
-from .onnx import OnnxSpec, export_onnx, ort_session, run_session
+from .onnx import ExportError, OnnxSpec, export_onnx, ort_session, run_session
 from .parity import TOLERANCE, Parity, check_parity
 from .wrap import SamplerGraph
 
@@ -79,7 +79,15 @@ def _onnx(
     # Parity runs on the temp file, so a graph that fails it never appears under `path`.
     with atomic_path(path, "ONNX path") as tmp:
         spec = export_onnx(graph, tmp, optimize=optimize, opset=opset)
-        session = ort_session(tmp, threads=1)
+        try:
+            session = ort_session(tmp, threads=1)
+        except Exception as err:  # onnxruntime raises its own pybind classes (Fail, InvalidGraph)
+            raise ExportError(
+                f"ONNX export to {path}: the exported graph does not load in ONNX Runtime "
+                f"({type(err).__name__}: {err}); nothing was written. torch.export and the ONNX "
+                "conversion succeeded, so this is a converter/runtime mismatch: try another "
+                "opset= or optimize=False"
+            ) from err
         parity = check_parity(
             graph, lambda feeds: run_session(session, feeds), draws=draws, tol=tol
         )
