@@ -133,7 +133,8 @@ def test_random_sigkills_leave_old_or_new_never_mixed(tmp_path):
         server.stdin.close()
         server.kill()
         server.wait()
-    print(f"{KILLS} kills: A {seen[0]}, B {seen[1]}, {interrupted} of the filesystem-call kills during a save")  # with -s
+    # shown with -s
+    print(f"{KILLS} kills: A {seen[0]}, B {seen[1]}, {interrupted} filesystem-call kills in a save")
     assert sum(seen) == KILLS
     assert min(seen) > 0, f"all kills found the same save ({seen}): the kills were not random"
     # the deterministic kills before a save's final os.replace leave its temporary behind

@@ -36,6 +36,7 @@ from torch import nn
 
 import policyprune as pp
 from policyprune.distill import ConsistencyDistiller, DistillConfig, distill
+from policyprune.errors import check_real
 from policyprune.sampling import ConsistencySampler, DDIMSampler, DDPMSampler
 from policyprune.train import fit
 
@@ -61,7 +62,14 @@ class Budget:
     seed: int = 0
 
     def scaled(self, factor: float) -> Budget:
-        """Step counts times ``factor`` (at least 1 each; a warm-up of 0 stays 0)."""
+        """Step counts times ``factor`` (at least 1 each; a warm-up of 0 stays 0).
+
+        >>> Budget().scaled(0)
+        Traceback (most recent call last):
+        ...
+        policyprune.errors.InvalidValue: factor: expected a finite float > 0, got 0.0
+        """
+        check_real("factor", factor, low=0, low_open=True)
         steps = ("gate_steps", "finetune_steps", "distill_steps")
         return dataclasses.replace(
             self,

@@ -139,7 +139,8 @@ def export_coreml(
 
     Args:
         graph: a :mod:`policyprune.deploy.wrap` module.
-        path: the ``.mlpackage`` directory to write; its parent must exist.
+        path: the ``.mlpackage`` directory to write (missing parents are created; the package
+            appears complete or not at all).
         precision: ``"fp16"`` (compute and weights in half; I/O stays float32) or ``"fp32"``.
         batch: the fixed batch size of the package (Core ML shapes are static here).
         deployment_target: a ``coremltools.target`` name, e.g. ``"iOS16"``, ``"macOS13"``.
