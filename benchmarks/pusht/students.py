@@ -1,0 +1,445 @@
+"""Train Push-T students: one pruned stage 1, a distillation recipe, a learning curve (issue #15).
+
+A student is a scheme (``4:8`` = D4), a block selection (``learned`` gates, ``svd``, ``first``),
+a distillation recipe (:data:`RECIPES`) and a training seed. Stage 1 (the sweep's: gates trained
+with the weights, :func:`policyprune.finalize`, fine-tune; or a fixed selection + the same number
+of fine-tune steps) is shared by every recipe of a scheme / selection / seed. The recipe then
+distils a copy of it from the committed teacher for ``--steps`` optimizer steps, and every
+``--curve-every`` steps the student is rolled out closed loop on ``--curve-states``
+*training-side* states (the first state of training episodes: never the test or held-out
+states, which only ``table2`` reads), seed 0, at each of its NFEs. The curve's evaluations are not
+counted in ``cpu_minutes`` (wall minutes of training x threads).
+
+Everything is checkpointed (``policyprune.checkpoint``) at every curve point and the curve file is
+rewritten after each point, so a killed run resumes bit-identically (rerun the command). A
+finished student is ``<run>/students/<tag>-<selection>-<recipe>[@seedK]/`` with ``model/`` (a
+``save_pruned`` directory) and ``student.json`` (recipe, resolved config, NFEs, cost, curve),
+which :mod:`benchmarks.pusht.table2` scores.
+
+Usage:
+    # the pilot (D4 only, every recipe recipe), one process per recipe is fine:
+    nohup python -m benchmarks.pusht.students --run benchmarks/pusht/runs/pilot \
+        --recipes cd-today cd-ode > benchmarks/pusht/runs/pilot/a.log 2>&1 &
+    python -m benchmarks.pusht.students --run benchmarks/pusht/runs/pilot --report \
+        --out benchmarks/pusht/results/pilot          # pilot.{md,json,png}
+
+Example:
+    >>> sorted(RECIPES)
+    ['cd-ode', 'cd-ode-online', 'cd-today', 'dmd-2']
+    >>> student_name("2:8", "learned", "cd-ode", 1)
+    '2-8-learned-cd-ode@seed1'
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import json
+import shlex
+import sys
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+import policyprune as pp
+from policyprune.data import episode_split
+from policyprune.distill import (
+    ConsistencyDistiller,
+    DistillConfig,
+    DistributionMatchingConfig,
+    DistributionMatchingDistiller,
+)
+from policyprune.distill.distribution_matching import GeneratorSampler
+from policyprune.train import fit
+
+from .compress import (
+    Batches,
+    Budget,
+    consistency_sampler,
+    load_stage,
+    prune_stage,
+    save_stage,
+    teacher_sampler,
+)
+from .env_runner import evaluate
+from .obs import load_lowdim
+from .policy import ChunkPolicy, load_checkpoint, write_json
+from .train_teacher import DEFAULT_DATA, TrainConfig, make_data
+
+HERE = Path(__file__).resolve().parent
+TEACHER = HERE / "results" / "teacher"
+RUN = HERE / "runs" / "pilot"
+RESULTS = HERE / "results" / "pilot"
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """One recipe: ``kind`` ``cd`` (consistency) or ``dmd``; its config fields; optimiser."""
+
+    kind: str
+    config: dict[str, Any] = field(default_factory=dict)
+    lr: float = 1e-3
+    nfes: tuple[int, ...] = (4, 1)
+    warmup_steps: int = 500  # x0 warm-up (consistency only; counted in the steps)
+
+
+RECIPES: dict[str, Recipe] = {
+    # the recorded Table 2's recipe: DDIM target over the skip-10 grid, network epsilon
+    "cd-today": Recipe("cd"),
+    # the toy's best (docs/method.md): DPM-Solver++(2M) over 5 substeps, epsilon from the
+    # clipped x0 (the teacher audit's best deterministic sampler)
+    "cd-ode": Recipe("cd", {"solver": "dpmpp_2m", "teacher_substeps": 5, "clipped_eps": True}),
+    # the same with the online target (EMA decay 0, improved consistency training)
+    "cd-ode-online": Recipe(
+        "cd",
+        {
+            "solver": "dpmpp_2m",
+            "teacher_substeps": 5,
+            "clipped_eps": True,
+            "ema_start": 0.0,
+            "ema_end": 0.0,
+        },
+    ),
+    # distribution matching, 2-step generator (OneDP's recipe: Adam betas (0, 0.999), small
+    # generator lr), with the teacher-ODE anchor that kept the toy's modes
+    "dmd-2": Recipe(
+        "dmd", {"nfe": 2, "anchor_weight": 0.5, "anchor": "teacher"}, lr=3e-5, nfes=(2,)
+    ),
+}
+
+
+def train_side_states(n: int, data_path: Path = DEFAULT_DATA) -> np.ndarray:
+    """The first env state (the ``reset_to_state`` 5-vector) of the first ``n`` training
+    episodes of the teacher's split: states the recipe choice may look at.
+
+    >>> train_side_states(2).shape
+    (2, 5)
+    """
+    buf = load_lowdim(data_path)
+    cfg = TrainConfig()
+    train_eps, _ = episode_split(buf.n_episodes, cfg.val_ratio, cfg.seed, cfg.max_train_episodes)
+    starts = np.concatenate([[0], buf.episode_ends[:-1]])
+    return np.asarray(buf.data["state"][starts[np.sort(train_eps)[:n]]], dtype=np.float64)
+
+
+def student_name(scheme: str, selection: str, recipe: str, seed: int = 0) -> str:
+    """The folder name of a student (``@seedK`` only for training seeds other than 0)."""
+    name = f"{scheme.replace(':', '-')}-{selection}-{recipe}"
+    return name if seed == 0 else f"{name}@seed{seed}"
+
+
+def build_samplers(
+    model: nn.Module, mcfg: Any, kind: str, config: dict[str, Any], nfes: tuple[int, ...]
+) -> dict[int, nn.Module]:
+    """The student's samplers by NFE: consistency (re-noising multistep) or the generator."""
+    if kind == "cd":
+        return {k: consistency_sampler(model, mcfg, k, {"distill": config}) for k in nfes}
+    positions = tuple(config["positions"])
+    return {
+        len(positions): GeneratorSampler(model, pp.get_adapter(model), mcfg.schedule(), positions)
+    }
+
+
+class Students:
+    """Trains (or resumes) students in ``run`` (see the module docstring)."""
+
+    def __init__(self, run: Path, curve_states: int, threads: int, teacher: Path = TEACHER):
+        self.run, self.threads, self.teacher_dir = Path(run), threads, Path(teacher)
+        self.teacher, self.normalizer, self.mcfg, self.tmeta = load_checkpoint(self.teacher_dir)
+        self.teacher.requires_grad_(False).eval()
+        self.data = make_data(DEFAULT_DATA, self.mcfg, TrainConfig(), self.normalizer)
+        self.states = train_side_states(curve_states)
+
+    def stage1(
+        self, scheme: str, selection: str, seed: int
+    ) -> tuple[nn.Module, pp.PruneResult, dict[str, Any]]:
+        """Pruned + fine-tuned model and its meta (cached in ``<run>/prune``)."""
+        key = f"{scheme.replace(':', '-')}-{selection}" + ("" if seed == 0 else f"@seed{seed}")
+        pdir = self.run / "prune" / key
+        loaded = load_stage(pdir, self.mcfg)
+        if loaded is None:
+            budget = dataclasses.replace(Budget(), seed=seed)
+            model, result, meta = prune_stage(
+                self.teacher, scheme, selection, self.data, self.mcfg, budget
+            )
+            meta["cpu_minutes"] = meta["minutes"] * self.threads
+            save_stage(pdir, model, result, meta)
+            loaded = load_stage(pdir, self.mcfg)
+        return loaded  # type: ignore[return-value]
+
+    def score(self, sampler: nn.Module) -> dict[str, Any]:
+        """Closed-loop mean score on the training-side states, seed 0."""
+        mcfg = self.mcfg
+        rng = torch.get_rng_state()  # the curve must not shift the training's random stream
+        try:
+            ev = evaluate(
+                lambda s: ChunkPolicy(
+                    sampler, self.normalizer, mcfg.n_obs_steps, mcfg.n_action_steps, s
+                ),
+                self.states,
+                (0,),
+                progress=False,
+                n_obs_steps=mcfg.n_obs_steps,
+                n_action_steps=mcfg.n_action_steps,
+            )
+        finally:
+            torch.set_rng_state(rng)
+        return {"score": ev["mean_score"], "success": ev["success_rate"]}
+
+    def references(self) -> dict[str, Any]:
+        """The teacher's DDPM-100 / DDIM-10 and the undistilled D4 on the curve states
+        (cached in ``<run>/references.json``): the lines a curve is read against."""
+        path = self.run / "references.json"
+        refs = json.loads(path.read_text()) if path.is_file() else {}
+        todo = {
+            "teacher-ddpm100": (self.teacher, "ddpm", 100),
+            "teacher-ddim10": (self.teacher, "ddim", 10),
+        }
+        for name, (model, kind, nfe) in todo.items():
+            if name not in refs:
+                refs[name] = self.score(teacher_sampler(model, self.mcfg, kind, nfe))
+                write_json(path, refs)
+        return refs
+
+    def run_student(
+        self,
+        scheme: str,
+        selection: str,
+        recipe: str,
+        steps: int,
+        curve_every: int,
+        seed: int = 0,
+        command: str = "",
+    ) -> Path:
+        """Distil (or resume) one student; returns its folder (``model/`` + ``student.json``)."""
+        cand = RECIPES[recipe]
+        out_dir = self.run / "students" / student_name(scheme, selection, recipe, seed)
+        if (out_dir / "student.json").is_file():
+            return out_dir
+        stage, result, stage_meta = self.stage1(scheme, selection, seed)
+        curve_path = out_dir / "curve.json"
+        curve: dict[str, Any] = (
+            json.loads(curve_path.read_text())
+            if curve_path.is_file()
+            else {
+                "recipe": recipe,
+                "kind": cand.kind,
+                "config": cand.config,
+                "lr": cand.lr,
+                "steps": steps,
+                "threads": self.threads,
+                "points": [],
+                "train_seconds": 0.0,
+                "started": _now(),
+            }
+        )
+        student = copy.deepcopy(stage).requires_grad_(True).train()
+        torch.manual_seed(seed + 2)
+        if cand.kind == "cd":
+            dcfg = DistillConfig(
+                total_steps=steps, warmup_steps=cand.warmup_steps, seed=seed, **cand.config
+            )
+            d: Any = ConsistencyDistiller(self.teacher, student, self.mcfg.schedule(), config=dcfg)
+            opt = torch.optim.AdamW(
+                student.parameters(), lr=cand.lr, betas=(0.9, 0.95), weight_decay=1e-3
+            )
+            after = [lambda _: d.update_target()]
+
+            def final() -> tuple[nn.Module, dict[str, Any]]:
+                return d.target, d.config.to_dict()
+        else:
+            d = DistributionMatchingDistiller(
+                self.teacher,
+                student,
+                self.mcfg.schedule(),
+                config=DistributionMatchingConfig(seed=seed, **cand.config),
+            )
+            opt = torch.optim.Adam(d.param_groups(cand.lr, 1e-3), betas=(0.0, 0.999))
+            after = []
+
+            def final() -> tuple[nn.Module, dict[str, Any]]:
+                return d.generator, d.config.to_dict()
+
+        last = {"t": time.perf_counter()}
+
+        def point(done: int, loss: float) -> None:
+            if done % curve_every and done != steps:
+                return
+            curve["train_seconds"] += time.perf_counter() - last["t"]
+            if not any(p["step"] == done for p in curve["points"]):
+                training = student.training
+                model, config = final()
+                row = {
+                    "step": done,
+                    "loss": float(loss),
+                    "cpu_minutes": curve["train_seconds"] / 60 * self.threads,
+                }
+                for k, s in build_samplers(model, self.mcfg, cand.kind, config, cand.nfes).items():
+                    row[f"nfe{k}"] = self.score(s)
+                student.train(training)
+                curve["points"].append(row)
+                write_json(curve_path, curve)
+                print(f"[{_now()}] {out_dir.name} step {done}: {row}", flush=True)
+            last["t"] = time.perf_counter()
+
+        out_dir.mkdir(parents=True, exist_ok=True)
+        fit(
+            student,
+            d.loss,
+            Batches(self.data, Budget().batch_size, seed + 2),
+            opt,
+            steps,
+            after_step=after,
+            callbacks=[point],
+            state={"distiller": d},
+            checkpoint=out_dir / "ckpt",
+            checkpoint_every=curve_every,
+            resume=True,
+            label=out_dir.name,
+            progress=False,
+        )
+        model, config = final()
+        pp.save_pruned(model.eval(), result, out_dir / "model")
+        nfes = sorted(build_samplers(model, self.mcfg, cand.kind, config, cand.nfes), reverse=True)
+        write_json(
+            out_dir / "student.json",
+            {
+                "scheme": scheme,
+                "selection": selection,
+                "recipe": recipe,
+                "kind": cand.kind,
+                "config": config,
+                "recipe_fields": cand.config,
+                "lr": cand.lr,
+                "nfes": nfes,
+                "steps": steps,
+                "threads": self.threads,
+                "training_seed": seed,
+                "kept": stage_meta["kept"],
+                "cpu_minutes": {
+                    "stage1": stage_meta.get("cpu_minutes", stage_meta["minutes"] * self.threads),
+                    "distill": curve["train_seconds"] / 60 * self.threads,
+                },
+                "teacher": {"path": str(self.teacher_dir), "step": self.tmeta.get("step")},
+                "curve": curve["points"],
+                "command": command,
+                "started": curve.get("started"),
+                "finished": _now(),
+            },
+        )
+        return out_dir
+
+
+def report(run: Path, out: Path) -> None:
+    """Every student's curve in ``run`` -> ``pilot.json``, ``pilot.md`` and ``pilot.png``."""
+    curves = []
+    for p in sorted(run.glob("students/*/curve.json")):
+        c = json.loads(p.read_text())
+        curves.append({"student": p.parent.name, **c})
+    refs_path = run / "references.json"
+    refs = json.loads(refs_path.read_text()) if refs_path.is_file() else {}
+    stages = {p.parent.name: json.loads(p.read_text()) for p in run.glob("prune/*/stage.json")}
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "pilot.json", {"stages": stages, "references": refs, "curves": curves})
+    lines = [
+        "# Push-T pilot: distillation recipes (issue #15)",
+        "",
+        "Curve states: the first states of 10 training episodes, seed 0 (never the test or "
+        "held-out states). cpu-min: distillation only, wall minutes x threads.",
+        "",
+        "References on the same states: "
+        + ", ".join(f"{k} {v['score']:.3f}" for k, v in refs.items()),
+        "",
+        "| student | steps | cpu-min | score by NFE (last point) | best point |",
+        "|---|---:|---:|---|---|",
+    ]
+    for c in curves:
+        if not c["points"]:
+            continue
+        last = c["points"][-1]
+        nfes = [k for k in last if k.startswith("nfe")]
+        best = max(c["points"], key=lambda p: max(p[k]["score"] for k in nfes))
+        lines.append(
+            f"| {c['student']} | {last['step']} | {last['cpu_minutes']:.0f} | "
+            + ", ".join(f"{k}: {last[k]['score']:.3f}" for k in nfes)
+            + f" | step {best['step']}: "
+            + ", ".join(f"{k} {best[k]['score']:.3f}" for k in nfes)
+            + " |"
+        )
+    (out / "pilot.md").write_text("\n".join(lines) + "\n")
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for c in curves:
+        if not c["points"]:
+            continue
+        for k in [k for k in c["points"][0] if k.startswith("nfe")]:
+            ax.plot(
+                [p["cpu_minutes"] for p in c["points"]],
+                [p[k]["score"] for p in c["points"]],
+                marker="o",
+                label=f"{c['student']} {k.upper()}",
+            )
+    for i, (k, v) in enumerate(refs.items()):
+        ax.axhline(v["score"], ls="--", color=f"C{7 + i}", lw=1, label=k)
+    ax.set_xlabel("distillation core-minutes")
+    ax.set_ylabel("closed-loop score (10 training-side states)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "pilot.png", dpi=120)
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--run", type=Path, default=RUN)
+    p.add_argument("--recipes", nargs="+", choices=sorted(RECIPES), default=[])
+    p.add_argument("--scheme", default="4:8")
+    p.add_argument("--selection", choices=("learned", "svd", "first"), default="learned")
+    p.add_argument("--seed", type=int, default=0, help="training seed")
+    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--curve-every", type=int, default=500)
+    p.add_argument("--curve-states", type=int, default=10)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--teacher", type=Path, default=TEACHER)
+    p.add_argument(
+        "--references", action="store_true", help="score the teacher on the curve states"
+    )
+    p.add_argument("--report", action="store_true")
+    p.add_argument("--out", type=Path, default=RESULTS)
+    a = p.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    if a.recipes or a.references:
+        runner = Students(a.run, a.curve_states, a.threads, a.teacher)
+        cmd = "python -m benchmarks.pusht.students " + " ".join(
+            map(shlex.quote, sys.argv[1:] if argv is None else argv)
+        )
+        print(f"[{_now()}] {cmd}", flush=True)
+        if a.references:
+            print(runner.references(), flush=True)
+        for name in a.recipes:
+            out = runner.run_student(
+                a.scheme, a.selection, name, a.steps, a.curve_every, a.seed, cmd
+            )
+            print(f"[{_now()}] {out}", flush=True)
+    if a.report:
+        report(a.run, a.out)
+
+
+if __name__ == "__main__":
+    main()
