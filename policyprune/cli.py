@@ -288,7 +288,7 @@ def resolve_spec(model: str | None, factory: str | None, batch: int) -> Any:
     """A :class:`PolicySpec` from a preset name, a ``--model`` factory, or a directory
     written by ``save_pruned`` (with ``--model`` building the unpruned architecture).
 
-    >>> resolve_spec("dp-t-lowdim", None, batch=1).nfe
+    >>> resolve_spec("dp-t-lowdim", None, batch=1).network_calls
     100
     """
     from torch import nn

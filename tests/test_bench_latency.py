@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import platform
 
 import pytest
@@ -104,7 +105,7 @@ def test_pruned_what_if_keeps_the_original():
     spec = PolicySpec.from_policy(tiny_dpt(4), name="tiny")
     small = spec.pruned("1:4").with_sampler("consistency", 4)
     assert len(small.policy.decoder.layers) == 1 and len(spec.policy.decoder.layers) == 4
-    assert small.nfe == 4 and spec.nfe == 100
+    assert small.network_calls == 4 and spec.network_calls == 100
     assert "svd-scores" in small.notes[-1] and small.name.startswith("tiny [1:4]")
 
 
@@ -120,3 +121,16 @@ def test_interleaved_timing_rotates_and_counts():
     assert rounds == ["aabbcc", "bbccaa", "ccaabb"]  # every round starts one further on
     with pytest.raises(ValueError, match="rounds >= 1"):
         time_interleaved(calls, rounds=0)
+
+
+def test_policy_spec_counts_network_calls_and_its_old_nfe_name_warns():
+    from conftest import tiny_mode
+    from policyprune.sampling import EDMSampler
+    from policyprune.sampling.schedules import EDMSchedule
+
+    spec = PolicySpec.from_policy(tiny_mode(2))
+    heun = EDMSampler(spec.policy, spec.adapter, EDMSchedule.exponential(3), nfe=3, solver="heun")
+    spec = dataclasses.replace(spec, sampler=heun)  # Heun: 2 calls a step but the last
+    assert spec.sampler.nfe == 3 and spec.network_calls == 5
+    with pytest.warns(DeprecationWarning, match="network_calls"):
+        assert spec.nfe == 5

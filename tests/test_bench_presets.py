@@ -19,7 +19,7 @@ def test_denoiser_kwargs_are_the_fixture_configs(kwargs, case):
 
 def test_dp_t_components_and_param_counts():
     spec = PRESETS["dp-t"]()
-    assert spec.name == "dp-t" and spec.nfe == 100 and spec.sampler_kind == "DDPMSampler"
+    assert spec.name == "dp-t" and spec.network_calls == 100 and spec.sampler_kind == "DDPMSampler"
     assert any("random weights" in n for n in spec.notes)
     enc, den = spec.components()
     assert (enc.name, den.name) == ("observation encoder", "denoiser")

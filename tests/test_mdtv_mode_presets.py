@@ -38,7 +38,7 @@ def test_discovery():
 
 
 def check_teacher(spec) -> None:
-    assert spec.nfe == 10 and spec.sampler_kind == "EDMSampler"
+    assert spec.network_calls == 10 and spec.sampler_kind == "EDMSampler"
     sched = spec.sampler.schedule
     sigmas = sched.sigmas[1:]  # sigmas[0] is the clean end, 0
     assert float(sigmas.min()) == pytest.approx(0.001) and float(sigmas.max()) == pytest.approx(80)
@@ -103,7 +103,7 @@ def test_mdtv_sampler_encodes_once_per_chunk(mdtv_spec):
             plain = spec.with_sampler("edm", 10)
             plain.sampler.adapter = PlainMDTVAdapter()
             plain.sampler.sample(cond, generator=torch.Generator().manual_seed(0))
-            assert len(calls) == plain.nfe == 10  # the plain forward encodes every step
+            assert len(calls) == plain.network_calls == 10  # the plain forward encodes every step
     finally:
         handle.remove()
     prep, den = spec.components()[-2:]

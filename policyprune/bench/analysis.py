@@ -413,18 +413,18 @@ def analyze(
             res = _component_result(comp, spec.batch, seed)
             runner.time(comp.name, comp.graph, spec.batch, res)
             results.append(res)
-        sampler = SamplerResult(kind=spec.sampler_kind, nfe=spec.nfe)
+        sampler = SamplerResult(kind=spec.sampler_kind, nfe=spec.network_calls)
         skip = {}
-        if spec.nfe > max_graph_nfe:
+        if spec.network_calls > max_graph_nfe:
             skip = dict.fromkeys(
                 EXPORTING,
                 (
-                    f"whole-sampler graph not built for NFE {spec.nfe} > max_graph_nfe "
+                    f"whole-sampler graph not built for NFE {spec.network_calls} > max_graph_nfe "
                     f"{max_graph_nfe} (the unrolled export grows linearly with NFE); the total "
                     "uses denoiser per call x NFE"
                 ),
             )
-        runner.time(f"sampler ({spec.nfe} steps)", spec.sampler_graph(), spec.batch, sampler, skip)
+        runner.time(f"sampler ({spec.network_calls} steps)", spec.sampler_graph(), spec.batch, sampler, skip)
     return Analysis(
         model=spec.name,
         backends=names,

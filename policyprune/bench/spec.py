@@ -15,13 +15,14 @@ Example:
     >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=2,
     ...     n_head=2, n_emb=16, causal_attn=True)
     >>> spec = PolicySpec.from_policy(m, name="tiny")
-    >>> spec.sampler_kind, spec.nfe, [c.name for c in spec.components()]
+    >>> spec.sampler_kind, spec.network_calls, [c.name for c in spec.components()]
     ('DDPMSampler', 100, ['denoiser'])
 """
 
 from __future__ import annotations
 
 import copy
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -91,7 +92,7 @@ class PolicySpec:
     >>> from policyprune.adapters.dpt import TransformerForDiffusion
     >>> spec = PolicySpec.from_policy(TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2,
     ...     cond_dim=4, n_layer=4, n_head=2, n_emb=16, causal_attn=True))
-    >>> spec.sampler_kind, spec.nfe
+    >>> spec.sampler_kind, spec.network_calls
     ('DDPMSampler', 100)
     >>> small = spec.pruned("2:4").with_sampler("consistency", 4)
     >>> small.name, len(small.policy.decoder.layers)
@@ -143,7 +144,7 @@ class PolicySpec:
         ...         return h[..., :2]
         >>> ex = DenoiserInputs(torch.zeros(1, 8, 2), torch.tensor([10]), {"obs": torch.zeros(1, 16)})
         >>> spec = PolicySpec.from_policy(Net(), sampler="consistency", nfe=4, example_inputs=ex)
-        >>> spec.adapter.name, spec.nfe, spec.sampler.action_shape
+        >>> spec.adapter.name, spec.network_calls, spec.sampler.action_shape
         ('generic', 4, (8, 2))
         """
         if not isinstance(policy, nn.Module):
@@ -189,9 +190,21 @@ class PolicySpec:
 
     # ---- derived ---------------------------------------------------------------------------
     @property
-    def nfe(self) -> int:
-        """Network evaluations per action chunk (Heun counts two per step but the last)."""
+    def network_calls(self) -> int:
+        """Network evaluations per action chunk (Heun counts two per step but the last); the
+        sampler's own ``nfe`` counts solver steps."""
         return int(getattr(self.sampler, "network_calls", self.sampler.nfe))
+
+    @property
+    def nfe(self) -> int:
+        """Deprecated name of :attr:`network_calls` (it read like the sampler's step count)."""
+        warnings.warn(
+            "PolicySpec.nfe is deprecated: use PolicySpec.network_calls (network evaluations "
+            "per chunk; Sampler.nfe counts solver steps)",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return self.network_calls
 
     @property
     def sampler_kind(self) -> str:
@@ -223,7 +236,7 @@ class PolicySpec:
             prepared = self.adapter.prepare_condition(self.policy, cond)
         graph = DenoiserGraph(self.policy, self.adapter, prepared, ex.sample, ex.t)
         active = self.adapter.active_parameters(self.policy)
-        return Component("denoiser", graph, self.nfe, "denoiser", self.policy, active)
+        return Component("denoiser", graph, self.network_calls, "denoiser", self.policy, active)
 
     def components(self) -> list[Component]:
         """Encoders, then the prepare component (if any), then the denoiser."""
@@ -243,7 +256,7 @@ class PolicySpec:
         >>> from policyprune.adapters.dpt import TransformerForDiffusion
         >>> spec = PolicySpec.from_policy(TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2,
         ...     cond_dim=4, n_layer=4, n_head=2, n_emb=16, causal_attn=True))
-        >>> spec.with_sampler("consistency", 4).nfe
+        >>> spec.with_sampler("consistency", 4).network_calls
         4
         """
         smp = build_sampler(self.policy, self.adapter, kind, nfe)
