@@ -194,7 +194,7 @@ class Students:
         return {"score": ev["mean_score"], "success": ev["success_rate"]}
 
     def references(self) -> dict[str, Any]:
-        """The teacher's DDPM-100 / DDIM-10 and the undistilled D4 on the curve states
+        """The teacher's DDPM-100 / DDIM-10 and each undistilled stage 1 on the curve states
         (cached in ``<run>/references.json``): the lines a curve is read against."""
         path = self.run / "references.json"
         refs = json.loads(path.read_text()) if path.is_file() else {}
@@ -202,6 +202,12 @@ class Students:
             "teacher-ddpm100": (self.teacher, "ddpm", 100),
             "teacher-ddim10": (self.teacher, "ddim", 10),
         }
+        # each stage 1 (pruned + fine-tuned, not distilled) with the teacher's own sampler: what
+        # distillation can at best keep of it
+        for stage in sorted((self.run / "prune").glob("*/stage.json")):
+            loaded = load_stage(stage.parent, self.mcfg)
+            if loaded is not None:
+                todo[f"stage1-{stage.parent.name}-ddpm100"] = (loaded[0], "ddpm", 100)
         for name, (model, kind, nfe) in todo.items():
             if name not in refs:
                 refs[name] = self.score(teacher_sampler(model, self.mcfg, kind, nfe))
