@@ -37,6 +37,7 @@ import torch
 from torch import Tensor
 
 from ..adapter import TimeKind
+from ..errors import InvalidValue
 
 PREDICTION_TYPES = ("epsilon", "sample", "v_prediction")
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
@@ -533,6 +534,26 @@ class DiscreteSchedule(Schedule):
             f"prediction_type={self.prediction_type!r}, clip_sample={self.clip_sample})"
         )
 
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready settings (exact: floats round-trip); :meth:`from_dict` reads them back.
+
+        >>> s = DiscreteSchedule.make(10, clip_sample=1.0)
+        >>> torch.equal(DiscreteSchedule.from_dict(s.to_dict()).alphas_cumprod, s.alphas_cumprod)
+        True
+        """
+        return {
+            "type": "DiscreteSchedule",
+            "alphas_cumprod": self.alphas_cumprod.tolist(),
+            "prediction_type": self.prediction_type,
+            "clip_sample": self.clip_sample,
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> DiscreteSchedule:
+        """The schedule of :meth:`to_dict` settings (checked as the constructor checks)."""
+        _check_dict(data, "DiscreteSchedule", ("alphas_cumprod", "prediction_type", "clip_sample"))
+        return cls(data["alphas_cumprod"], data["prediction_type"], data["clip_sample"])
+
 
 class EDMSchedule(Schedule):
     """A continuous EDM schedule on an explicit sigma grid; the teacher outputs denoised x0.
@@ -673,6 +694,33 @@ class EDMSchedule(Schedule):
             f"EDMSchedule(num_steps={self.num_steps}, sigma_min={self.sigma_min:.4g}, "
             f"sigma_max={self.sigma_max:.4g}, sigma_data={self.sigma_data})"
         )
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready settings (exact: floats round-trip); :meth:`from_dict` reads them back.
+
+        >>> s = EDMSchedule.exponential(10)
+        >>> torch.equal(EDMSchedule.from_dict(s.to_dict()).sigmas, s.sigmas)
+        True
+        """
+        return {
+            "type": "EDMSchedule",
+            "sigmas": self.sigmas[1:].tolist(),
+            "sigma_data": self.sigma_data,
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> EDMSchedule:
+        """The schedule of :meth:`to_dict` settings (checked as the constructor checks)."""
+        _check_dict(data, "EDMSchedule", ("sigmas", "sigma_data"))
+        return cls(data["sigmas"], data["sigma_data"])
+
+
+def _check_dict(data: Any, name: str, keys: tuple[str, ...]) -> None:
+    # to_dict's exact keys: a misspelt or missing setting is an error, never a silent default
+    want = {"type", *keys}
+    if not isinstance(data, Mapping) or set(data) != want or data["type"] != name:
+        got = sorted(data) if isinstance(data, Mapping) else type(data).__name__
+        raise InvalidValue("schedule", f"{name} settings with keys {sorted(want)}", repr(got))
 
 
 __all__ = [
