@@ -278,6 +278,7 @@ class Adapter:
     ``on_depth_changed``  update a ``num_layers`` int on the container's parent
     ``active_parameters`` parameters one call reads when fewer than all (MoE; default ``None``)
     ``presets``           named model factories for ``policyprune analyze`` (none)
+    ``model_spec``        constructor arguments a save records (none); ``build_model``
     ====================  ====================================================================
 
     When :meth:`pruning_unit` is more than 1, :meth:`block_groups` returns units (each
@@ -446,6 +447,35 @@ class Adapter:
     def presets(self) -> dict[str, Callable[..., Any]]:
         """Named model factories (``policyprune analyze --model NAME``); none by default."""
         return {}
+
+    # ---- (f) self-describing saves ---------------------------------------------------------
+    def model_spec(
+        self, policy: nn.Module, depth: Mapping[str, int] | None = None
+    ) -> dict[str, Any] | None:
+        """A JSON-ready description from which :meth:`build_model` rebuilds ``policy``'s
+        unpruned architecture (constructor arguments), or ``None`` when unknown (the default:
+        then a saved model needs its architecture passed to ``load_pruned``).
+
+        ``depth`` (block group -> number of blocks) is the depth to rebuild: ``save_pruned``
+        passes the result's ``original_depth``, since ``policy`` itself is already cut.
+
+        >>> Adapter().model_spec(torch.nn.Linear(2, 2)) is None
+        True
+        """
+        return None
+
+    def build_model(self, spec: Mapping[str, Any]) -> nn.Module:
+        """A fresh, unpruned model from a :meth:`model_spec` description (random weights).
+
+        >>> Adapter().build_model({})
+        Traceback (most recent call last):
+        ...
+        NotImplementedError: adapter '' cannot rebuild a model from a description; pass the unpruned model: load_pruned(model, dir)
+        """
+        raise NotImplementedError(
+            f"adapter {self.name!r} cannot rebuild a model from a description; pass the "
+            "unpruned model: load_pruned(model, dir)"
+        )
 
 
 def _drop_children(policy: nn.Module, path: str, keys: set[str], group: BlockGroup) -> None:

@@ -434,7 +434,7 @@ def test_version_1_directories_still_load(tmp_path):
     (d / "prune.json").write_text(result.to_json())
     loaded, again = pp.load_pruned(tiny_dpt(4), d)
     assert again == result and again.digest is None
-    assert json.loads((saved(tmp_path, name="v2") / "prune.json").read_text())["version"] == 2
+    assert json.loads((saved(tmp_path, name="v2") / "prune.json").read_text())["version"] == 3
 
 
 @contextlib.contextmanager

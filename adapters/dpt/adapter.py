@@ -22,7 +22,7 @@ Example:
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import torch
@@ -157,3 +157,38 @@ class DPTAdapter(Adapter):
         from .presets import PRESETS
 
         return PRESETS
+
+    def model_spec(
+        self, policy: nn.Module, depth: Mapping[str, int] | None = None
+    ) -> dict[str, Any] | None:
+        """``{"class": "TransformerForDiffusion", "kwargs": {...}}`` for our reference class
+        (its recorded constructor arguments, the depth from ``depth``); ``None`` for other
+        classes (upstream's, subclasses).
+
+        >>> from policyprune.adapters.dpt import TransformerForDiffusion
+        >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=4,
+        ...     n_head=2, n_emb=16, causal_attn=True)
+        >>> spec = DPTAdapter().model_spec(m, {"decoder": 4})
+        >>> spec["kwargs"]["n_layer"], len(DPTAdapter().build_model(spec).decoder.layers)
+        (4, 4)
+        """
+        # absolute imports: the class identity check must see the installed module's class
+        from policyprune.adapters._kwargs import init_kwargs, json_ready, with_depth
+        from policyprune.adapters.dpt.model import TransformerForDiffusion
+
+        kwargs = init_kwargs(policy, TransformerForDiffusion)
+        if kwargs is None:
+            return None
+        # encoder-only: the trunk is the encoder (n_layer); else a transformer condition
+        # encoder has n_cond_layers blocks.
+        names = {"decoder": "n_layer"}
+        names["encoder"] = "n_layer" if policy.encoder_only else "n_cond_layers"
+        kwargs = with_depth(kwargs, depth, names, self.name)
+        return {"class": "TransformerForDiffusion", "kwargs": json_ready(kwargs, "model spec")}
+
+    def build_model(self, spec: Mapping[str, Any]) -> nn.Module:
+        """``TransformerForDiffusion(**spec["kwargs"])`` (see :meth:`model_spec`)."""
+        from policyprune.adapters._kwargs import spec_kwargs
+        from policyprune.adapters.dpt.model import TransformerForDiffusion
+
+        return TransformerForDiffusion(**spec_kwargs(spec, TransformerForDiffusion))

@@ -32,6 +32,8 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from .._kwargs import records_init_kwargs
+
 __all__ = ["SinusoidalPosEmb", "TransformerForDiffusion"]
 
 
@@ -93,6 +95,7 @@ class SinusoidalPosEmb(nn.Module):
         return torch.cat((angles.sin(), angles.cos()), dim=-1)  # (B, 2h)
 
 
+@records_init_kwargs  # kept for Adapter.model_spec (self-describing saves)
 class TransformerForDiffusion(nn.Module):
     """DP-T noise-prediction transformer: ``model(sample, timestep, cond) -> epsilon``.
 

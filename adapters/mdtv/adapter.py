@@ -65,7 +65,7 @@ Example:
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import torch
@@ -294,3 +294,35 @@ class MDTVAdapter(Adapter):
         from .presets import PRESETS
 
         return PRESETS
+
+    def model_spec(
+        self, policy: nn.Module, depth: Mapping[str, int] | None = None
+    ) -> dict[str, Any] | None:
+        """``{"class": "GCDenoiser", "sigma_data": ..., "inner": {"class": "MDTVTransformer",
+        "kwargs": {...}}}`` for the reference classes (recorded constructor arguments, the
+        depth from ``depth``; the device is not recorded);
+        ``None`` for upstream's and other classes.
+
+        >>> from policyprune.adapters.mdtv.model import GCDenoiser, MDTVTransformer
+        >>> inner = MDTVTransformer(obs_dim=16, goal_dim=12, device="cpu", n_obs_token=3,
+        ...     goal_conditioned=True, action_dim=7, proprio_dim=8, embed_dim=32,
+        ...     embed_pdrob=0.0, attn_pdrop=0.0, resid_pdrop=0.0, mlp_pdrop=0.0, n_dec_layers=2,
+        ...     n_enc_layers=2, n_heads=4, goal_seq_len=1, obs_seq_len=1, action_seq_len=10,
+        ...     use_ada_conditioning=True)
+        >>> spec = MDTVAdapter().model_spec(GCDenoiser(inner), {"encoder": 2, "decoder": 2})
+        >>> spec["class"], spec["inner"]["class"], spec["sigma_data"]
+        ('GCDenoiser', 'MDTVTransformer', 0.5)
+        """
+        # absolute imports: the class identity check must see the installed module's class
+        from policyprune.adapters._kwargs import edm_wrapped_spec
+        from policyprune.adapters.mdtv.model import GCDenoiser, MDTVTransformer
+
+        names = {"encoder": "n_enc_layers", "decoder": "n_dec_layers"}
+        return edm_wrapped_spec(policy, GCDenoiser, MDTVTransformer, depth, names, self.name, None)
+
+    def build_model(self, spec: Mapping[str, Any]) -> nn.Module:
+        """``GCDenoiser(MDTVTransformer(**kwargs), sigma_data)`` (see :meth:`model_spec`)."""
+        from policyprune.adapters._kwargs import build_edm_wrapped
+        from policyprune.adapters.mdtv.model import GCDenoiser, MDTVTransformer
+
+        return build_edm_wrapped(spec, GCDenoiser, MDTVTransformer)

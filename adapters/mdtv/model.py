@@ -38,6 +38,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .._kwargs import records_init_kwargs
+
 __all__ = [
     "MDTVMLP",
     "AdaLNZero",
@@ -474,6 +476,7 @@ def _goal_mlp(goal_dim: int, embed_dim: int, use_mlp: bool) -> nn.Module:
 # ---------------------------------------------------------------------------------------------
 
 
+@records_init_kwargs  # kept for Adapter.model_spec (self-describing saves)
 class MDTVTransformer(nn.Module):
     """MDT-V score network: goal + state tokens -> encoder; noisy actions + sigma -> decoder.
 

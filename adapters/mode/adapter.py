@@ -62,7 +62,7 @@ Example:
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import torch
@@ -396,3 +396,33 @@ class MoDEAdapter(Adapter):
         from .presets import PRESETS
 
         return PRESETS
+
+    def model_spec(
+        self, policy: nn.Module, depth: Mapping[str, int] | None = None
+    ) -> dict[str, Any] | None:
+        """``{"class": "GCDenoiser", "sigma_data": ..., "inner": {"class": "MoDeDiT",
+        "kwargs": {...}}}`` for the reference classes (recorded constructor arguments, the
+        depth from ``depth``; ``device`` recorded as ``"cpu"``);
+        ``None`` for upstream's and other classes.
+
+        >>> from policyprune.adapters.mode.model import GCDenoiser, MoDeDiT
+        >>> inner = MoDeDiT(obs_dim=16, goal_dim=8, device="cpu", goal_conditioned=True,
+        ...     action_dim=3, embed_dim=32, embed_pdrob=0.0, attn_pdrop=0.0, n_layers=2,
+        ...     n_heads=4, goal_seq_len=1, obs_seq_len=1, action_seq_len=5, state_dim=3)
+        >>> spec = MoDEAdapter().model_spec(GCDenoiser(inner))
+        >>> spec["class"], spec["inner"]["class"], spec["sigma_data"]
+        ('GCDenoiser', 'MoDeDiT', 0.5)
+        """
+        # absolute imports: the class identity check must see the installed module's class
+        from policyprune.adapters._kwargs import edm_wrapped_spec
+        from policyprune.adapters.mode.model import GCDenoiser, MoDeDiT
+
+        names = {"blocks": "n_layers"}
+        return edm_wrapped_spec(policy, GCDenoiser, MoDeDiT, depth, names, self.name, "cpu")
+
+    def build_model(self, spec: Mapping[str, Any]) -> nn.Module:
+        """``GCDenoiser(MoDeDiT(**kwargs), sigma_data)`` (see :meth:`model_spec`)."""
+        from policyprune.adapters._kwargs import build_edm_wrapped
+        from policyprune.adapters.mode.model import GCDenoiser, MoDeDiT
+
+        return build_edm_wrapped(spec, GCDenoiser, MoDeDiT)

@@ -49,6 +49,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .._kwargs import records_init_kwargs
+
 __all__ = [
     "CausalSelfAttention",
     "GCDenoiser",
@@ -376,6 +378,7 @@ class MoDeBlock(nn.Module):
         return x + mixed
 
 
+@records_init_kwargs  # kept for Adapter.model_spec (self-describing saves)
 class MoDeDiT(nn.Module):
     """The MoDE denoising transformer (inner network of :class:`GCDenoiser`).
 

@@ -19,12 +19,13 @@ from .gates import GateSet, PruneConfig, insert_gates, remove_gates
 from .result import PruneResult, gate_result, selection_result
 from .scheme import plan_scheme
 from .scoring import score_blocks
-from .storage import load_pruned, save_pruned
+from .storage import PruneMeta, load_pruned, read_prune_meta, save_pruned
 from .surgery import apply_prune, count_parameters, finalize
 
 __all__ = [
     "GateSet",
     "PruneConfig",
+    "PruneMeta",
     "PruneResult",
     "apply_prune",
     "count_parameters",
@@ -33,6 +34,7 @@ __all__ = [
     "insert_gates",
     "load_pruned",
     "plan_scheme",
+    "read_prune_meta",
     "remove_gates",
     "save_pruned",
     "score_blocks",

@@ -24,10 +24,14 @@ from ..errors import InvalidValue, check_int, check_real, check_type, is_real
 from .gates import GateSet, get_gates
 
 #: prune.json format: 1 = the fields below; 2 = plus ``digest`` (the weights' sha256, written by
-#: :func:`~policyprune.prune.save_pruned`). A result without a digest is written as version 1,
-#: byte-compatible with the previous loader.
-FORMAT_VERSION = 2
+#: :func:`~policyprune.prune.save_pruned`); 3 = plus the ``model`` / ``schedule`` / ``sampler``
+#: block of a self-describing save (read by :mod:`policyprune.prune.storage`, not a field of
+#: :class:`PruneResult`). A result without a digest is written as version 1, byte-compatible
+#: with the previous loader.
+FORMAT_VERSION = 3
 _FIELDS = ("adapter", "scheme", "kept", "original_depth", "probabilities", "scores", "selection")
+#: the self-describing block of version 3 (see :func:`policyprune.prune.read_prune_meta`)
+META_FIELDS = ("model", "schedule", "sampler")
 
 
 def _check_kept(kept: Any, original_depth: Any) -> tuple[dict[str, list[int]], dict[str, int]]:
@@ -122,14 +126,15 @@ class PruneResult:
 
     @classmethod
     def from_json(cls, text: str) -> PruneResult:
-        """Parse :meth:`to_json` output (format version 1 or 2), checking every field.
+        """Parse :meth:`to_json` output (format version 1, 2 or 3), checking every field; the
+        version-3 ``model`` / ``schedule`` / ``sampler`` block is left to the storage layer.
 
-        >>> PruneResult.from_json('{"version": 3}')
+        >>> PruneResult.from_json('{"version": 4}')
         Traceback (most recent call last):
         ...
-        policyprune.errors.InvalidValue: prune result: expected a JSON object with version 1 or 2, got version 3
+        policyprune.errors.InvalidValue: prune result: expected a JSON object with version 1, 2 or 3, got version 4
         """
-        expected = "a JSON object with version 1 or 2"
+        expected = "a JSON object with version 1, 2 or 3"
         try:
             data = json.loads(text)
         except ValueError as err:  # JSONDecodeError, or bytes that are not UTF-8
@@ -137,9 +142,13 @@ class PruneResult:
         if not isinstance(data, dict):
             raise InvalidValue("prune result", expected, f"JSON {type(data).__name__}")
         version = data.get("version")
-        if version not in (1, 2) or isinstance(version, bool):
+        if version not in (1, 2, 3) or isinstance(version, bool):
             raise InvalidValue("prune result", expected, f"version {version!r}")
-        allowed = set(_FIELDS) | {"version"} | ({"digest"} if version == 2 else set())
+        allowed = set(_FIELDS) | {"version"} | ({"digest"} if version >= 2 else set())
+        if version == 3:
+            allowed |= set(META_FIELDS)
+            for key in META_FIELDS:
+                data.pop(key, None)
         unknown = sorted(set(data) - allowed)
         missing = sorted({"adapter", "scheme", "kept", "original_depth"} - set(data))
         if unknown or missing:
@@ -253,4 +262,4 @@ def selection_result(
     )
 
 
-__all__ = ["FORMAT_VERSION", "PruneResult", "gate_result", "selection_result"]
+__all__ = ["FORMAT_VERSION", "META_FIELDS", "PruneResult", "gate_result", "selection_result"]
