@@ -92,12 +92,20 @@ class Counter:
 
 
 @pytest.fixture(scope="module")
-def scored(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+def folders(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny teacher checkpoint and three student folders (no rollouts: fast)."""
     root = tmp_path_factory.mktemp("table2")
     _teacher(root)
     _student(root, "1-2-learned-cd", "cd", scale=0.9)
     _student(root, "1-2-learned-cd-seed1", "cd", seed=1, scale=0.8)
     _student(root, "1-2-learned-dmd", "dmd", scale=0.9)
+    return root
+
+
+@pytest.fixture(scope="module")
+def scored(folders: Path) -> tuple[Path, dict]:
+    """The table of ``folders`` (rollouts on 2 + 2 states, 2 seeds, 16 env steps)."""
+    root = folders
     torch.set_num_threads(1)
     data = table2.score_table(
         [root / "students"],
@@ -112,6 +120,7 @@ def scored(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     return root, data
 
 
+@pytest.mark.slow
 def test_schema_cells_and_fields(scored: tuple[Path, dict]) -> None:
     root, data = scored
     cells = [r["cell"] for r in data["rows"]]
@@ -150,6 +159,11 @@ def test_schema_cells_and_fields(scored: tuple[Path, dict]) -> None:
     assert by["lightdp-1-2-dmd2"]["sampler"] == "dmd"
     assert data["header"]["state_sets"]["held_out"]["source_seeds"] == [10000, 10001]
     assert data["teacher_samplers"] is None
+    assert [s["cells"] for s in data["students"]] == [
+        ["lightdp-1-2-cm4", "lightdp-1-2-cm1"],
+        ["lightdp-1-2-cm4@seed1", "lightdp-1-2-cm1@seed1"],
+        ["lightdp-1-2-dmd2"],
+    ]
     md = (root / "out" / "pusht_table2.md").read_text()
     assert "`lightdp-1-2-dmd2`" in md and "## Targets" in md
     assert json.loads((root / "out" / "pusht_table2.json").read_text())["rows"][1]["cell"] == (
@@ -157,6 +171,7 @@ def test_schema_cells_and_fields(scored: tuple[Path, dict]) -> None:
     )
 
 
+@pytest.mark.slow
 def test_targets_missing_rows_are_missing(scored: tuple[Path, dict]) -> None:
     _, data = scored
     status = {t["target"]: t["status"] for t in data["targets"]}
@@ -216,6 +231,7 @@ def test_bootstrap_bad_shapes_and_zero_teacher() -> None:
     assert b["retention"] is None and b["ci95"] is None and b["n_valid"] == 0
 
 
+@pytest.mark.slow
 def test_cache_reused_then_invalidated_by_new_weights(
     scored: tuple[Path, dict], monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
@@ -241,6 +257,7 @@ def test_cache_reused_then_invalidated_by_new_weights(
     assert count.calls == 3 * 2 * 2  # teacher + cm4 + cm1, 2 splits, 2 seeds
 
 
+@pytest.mark.slow
 def test_rescore_matches_the_table(scored: tuple[Path, dict], capsys) -> None:
     root, data = scored
     by = {r["cell"]: r for r in data["rows"]}
@@ -261,8 +278,8 @@ def test_rescore_matches_the_table(scored: tuple[Path, dict], capsys) -> None:
     )
 
 
-def test_duplicate_cell_is_an_error(scored: tuple[Path, dict], tmp_path: Path) -> None:
-    root, _ = scored
+def test_duplicate_cell_is_an_error(folders: Path, tmp_path: Path) -> None:
+    root = folders
     src = root / "students" / "1-2-learned-cd"
     for name in ("a", "b"):
         d = tmp_path / name
@@ -286,8 +303,8 @@ def test_student_json_checked(tmp_path: Path) -> None:
         table2.load_student_info(tmp_path)
 
 
-def test_cli_bad_inputs(scored: tuple[Path, dict], tmp_path: Path, capsys) -> None:
-    root, _ = scored
+def test_cli_bad_inputs(folders: Path, tmp_path: Path, capsys) -> None:
+    root = folders
     teacher = ["--teacher", str(root / "teacher")]
     cases = [
         (["--students", str(tmp_path / "nope"), *teacher], "--students: no such directory"),
@@ -310,3 +327,41 @@ def test_cli_bad_inputs(scored: tuple[Path, dict], tmp_path: Path, capsys) -> No
         table2.main(["rescore", "--model", str(root / "teacher"), "--sampler", "ddim-3"])
     with pytest.raises(ValueError, match="--model"):
         table2.main(["rescore", "--model", str(tmp_path), *teacher])
+
+
+@pytest.mark.slow
+def test_latency_rows(tmp_path: Path) -> None:
+    pytest.importorskip("onnxruntime")
+    _teacher(tmp_path)
+    _student(tmp_path, "1-2-learned-dmd", "dmd", scale=0.9)
+    data = table2.score_table(
+        [tmp_path / "students"], tmp_path / "teacher", seeds=(0,), out=tmp_path / "out",
+        cache=tmp_path / "cache", teacher_samplers=tmp_path / "none.json",
+        **{**FAST, "n_states": 1, "latency": True},
+    )
+    by = {r["cell"]: r for r in data["rows"]}
+    teacher, dmd = by["teacher-ddpm100"], by["lightdp-1-2-dmd2"]
+    # the 100-step teacher is timed as its 4-step graph and scaled by 25
+    assert teacher["latency_extrapolated_from_nfe"] == 4
+    assert data["latency"]["cells"]["teacher-ddpm100"]["median_ms"] == teacher["latency_ms"]
+    assert dmd["latency_extrapolated_from_nfe"] is None and dmd["latency_ms"] > 0
+    assert teacher["latency_ms"] > dmd["latency_ms"]
+    assert (tmp_path / "onnx" / "teacher-ddpm100-nfe4.onnx").is_file()
+
+
+def test_other_teacher_step_is_refused(
+    folders: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    root = folders
+    count = Counter(monkeypatch)
+    src = root / "students" / "1-2-learned-cd"
+    d = tmp_path / "s"
+    (d / "model").mkdir(parents=True)
+    for f in (src / "model").iterdir():
+        (d / "model" / f.name).write_bytes(f.read_bytes())
+    info = json.loads((src / "student.json").read_text())
+    info["teacher"]["step"] = 8  # the scored teacher is at step 7
+    (d / "student.json").write_text(json.dumps(info))
+    with pytest.raises(ValueError, match="teacher.step"):
+        table2.score_table([d], root / "teacher", seeds=(0,), out=None, cache=None, **FAST)
+    assert count.calls == 0  # refused before any rollout

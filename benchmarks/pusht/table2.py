@@ -11,8 +11,8 @@ targets and the teacher-sampler audit summarised.
 
 Cells: ``lightdp-<N>-<M>-<method><nfe>`` for learned gates (method ``cm`` for consistency
 students, ``dmd`` for distribution-matching generators), ``first-...`` / ``svd-...`` for the
-selection ablations; a student whose training seed is not the smallest among the students of
-the same recipe and cell gets ``@seed<k>`` (``lightdp-4-8-cm4@seed1``). Every evaluation (cell,
+selection ablations; a student of training seed k != 0 gets ``@seed<k>``
+(``lightdp-4-8-cm4@seed1``), and the targets read seed 0's rows only. Every evaluation (cell,
 split, seed) is cached in ``--cache`` under a key of the sampler's weights and settings, the
 normaliser, the states and the rollout settings, so an interrupted run resumes and a retrained
 model is never scored from a stale cache.
@@ -237,39 +237,32 @@ class Cell:
 
 
 def plan_cells(student_dirs: Sequence[Path]) -> list[Cell]:
-    """The teacher's row, then every student at each of its NFEs; two students on one cell
-    (same selection, scheme, kind, NFE, training seed) are an error naming both folders.
+    """The teacher's row, then every student at each of its NFEs. Training seed 0 is a cell's
+    primary student; another seed ``k`` is named ``<cell>@seed<k>`` (the students runner's
+    folder convention). Two students on one name (e.g. two recipes of one scheme, selection and
+    kind) are an error naming both folders.
 
     >>> [c.name for c in plan_cells([])]
     ['teacher-ddpm100']
     """
     cells = [Cell(TEACHER_CELL, 100, "ddpm")]
-    infos = [(Path(d), load_student_info(d)) for d in student_dirs]
-    lowest: dict[tuple[str, str], int] = {}  # (base cell, recipe) -> smallest training seed
-    for _, info in infos:
-        for k in info["nfes"]:
-            key = (cell_name(info["selection"], info["scheme"], info["kind"], k), _recipe(info))
-            lowest[key] = min(lowest.get(key, info["training_seed"]), info["training_seed"])
     seen: dict[str, Path] = {}
-    for d, info in infos:
+    for d in map(Path, student_dirs):
+        info = load_student_info(d)
+        seed = int(info["training_seed"])
         for k in info["nfes"]:
-            base = cell_name(info["selection"], info["scheme"], info["kind"], k)
-            primary = info["training_seed"] == lowest[(base, _recipe(info))]
-            name = base if primary else f"{base}@seed{info['training_seed']}"
+            name = cell_name(info["selection"], info["scheme"], info["kind"], k,
+                             None if seed == 0 else seed)
             if name in seen:
                 raise InvalidValue(
                     "--students",
                     f"one student per cell, got {name} from both {seen[name]} and {d} "
-                    "(different recipes of one cell: score them in separate runs)",
+                    "(several recipes of one cell: pass the chosen students' folders)",
                     "duplicates",
                 )
             seen[name] = d
-            cells.append(Cell(name, int(k), info["kind"], d, info, primary))
+            cells.append(Cell(name, int(k), info["kind"], d, info, primary=seed == 0))
     return cells
-
-
-def _recipe(info: dict[str, Any]) -> str:
-    return str(info.get("recipe", ""))
 
 
 @dataclass
@@ -688,14 +681,19 @@ def measure_latency(
     """Every sampler exported (``measure.export_sampler``) and timed in one ONNX Runtime
     process, round-robin, one thread. ``samplers``: cell -> (sampler at at most ``cap``
     steps, the row's NFE); a shorter graph's time is scaled to the row's NFE."""
-    graphs, how = {}, {}
+    graphs, how, cells = {}, {}, {}
     for name, (sampler, _nfe) in samplers.items():
         path = Path(onnx_dir) / f"{name}-nfe{sampler.nfe}.onnx"
-        how[name] = export_sampler(sampler, path)
+        try:
+            how[name] = export_sampler(sampler, path)
+        except Exception as err:  # one graph that fails to export must not lose the others
+            cells[name] = {"median_ms": None, "error": f"{type(err).__name__}: {err}"}
+            continue
         graphs[name] = path
     timings = ort_latency_ms(graphs, rounds=max(1, LATENCY_REPEATS // LATENCY_PER_ROUND))
-    cells = {}
     for name, (sampler, nfe) in samplers.items():
+        if name not in graphs:
+            continue
         row = {**timings[name], **how[name]}
         if sampler.nfe != nfe:
             f = nfe / sampler.nfe
@@ -754,13 +752,14 @@ def score_table(
     states = load_states(states_file, splits, n_states)
     teacher = Teacher.load(teacher_dir)
     cells = plan_cells(find_students(students))
+    for cell in cells[1:]:  # refused before any rollout
+        _check_teacher(cell, teacher)
     cache_dir = None if cache is None else Path(cache)
     rows, evals, timed = [], {}, {}
     with torch_threads(threads):
         for cell in cells:
             model, kept = teacher.model, None
             if cell.student_dir is not None:
-                _check_teacher(cell, teacher)
                 model, result = load_student_model(cell.student_dir, teacher.cfg)
                 kept = result.kept
                 sampler = student_sampler(model, teacher.cfg, cell.info, cell.nfe)
@@ -788,8 +787,9 @@ def score_table(
             lat = measure_latency(timed, onnx_dir)
             for r in rows:
                 c = lat["cells"][r["cell"]]
-                r["latency_ms"] = c["median_ms"]
+                r["latency_ms"] = c.get("median_ms")
                 r["latency_extrapolated_from_nfe"] = c.get("extrapolated_from_nfe")
+    rows.sort(key=_row_order)
     state_sets = _declared_sets(states_file, states)
     header = {
         "command": command,
@@ -819,9 +819,9 @@ def score_table(
         "header": header,
         "latency": lat,
         "students": [
-            {k: v for k, v in c.info.items() if k != "curve"} | {"cell": c.name}
-            for c in cells
-            if c.student_dir is not None
+            {k: v for k, v in c.info.items() if k != "curve"}
+            | {"folder": _rel(d), "cells": [x.name for x in cells if x.student_dir == d]}
+            for d, c in {c.student_dir: c for c in cells if c.student_dir is not None}.items()
         ],
     }
     if out is not None:
@@ -830,6 +830,21 @@ def score_table(
         text = markdown(data)
         atomic_write(out / "pusht_table2.md", lambda p: Path(p).write_text(text))
     return data
+
+
+def _row_order(r: dict[str, Any]) -> tuple:
+    """Main rows (the teacher first, then deeper students first), then the ablations; within
+    a student: seed 0 before other seeds, NFE descending."""
+    return (
+        r["group"] != "main",
+        r["cell"] != TEACHER_CELL,
+        -r["depth"],
+        str(r["scheme"]),
+        str(r["selection"]),
+        str(r["kind"]),
+        r["training_seed"] or 0,
+        -r["nfe"],
+    )
 
 
 def _check_teacher(cell: Cell, teacher: Teacher) -> None:
@@ -920,7 +935,8 @@ def markdown(data: dict[str, Any]) -> str:
             "## Teacher samplers (`" + ts["file"] + "`)",
             "",
             f"Command: `{ts['command']}`; teacher step {ts['teacher_step']}, "
-            f"{ts['n_states']} test states.",
+            f"{ts['n_states']} test states; 'vs DDPM-100' is paired with the audit's own "
+            "DDPM-100 row on the seeds both measured.",
             "",
             "| row | sampler | NFE | deterministic | score | std over seeds | seeds | vs DDPM-100 |",
             "|---|---|---:|---|---:|---:|---|---:|",
@@ -929,7 +945,9 @@ def markdown(data: dict[str, Any]) -> str:
             rel = r["retention_vs_ddpm100"]
             lines.append(
                 f"| `{r['row']}` | {r['label']} | {r['nfe']} | {r['deterministic']} | "
-                f"{r['mean_score']:.3f} | {_f(r['std_over_seeds'], '.3f')} | {r['seeds']} | "
+                f"{r['mean_score']:.3f} | "
+                f"{_f(r['std_over_seeds'] if len(r['seeds']) > 1 else None, '.3f')} | "
+                f"{r['seeds']} | "
                 + ("—" if rel is None else f"{100 * rel:.1f} % ({r['paired_seeds']} seeds)")
                 + " |"
             )
@@ -937,7 +955,7 @@ def markdown(data: dict[str, Any]) -> str:
         "",
         "Score: per episode the max of clip(coverage / 0.95, 0, 1) (Diffusion Policy protocol); "
         "mean over every state of every split per seed, then over seeds; ± is the std over seeds "
-        "of those per-seed means. Core-min: stage 1 (pruning + fine-tune) + distillation, wall "
+        "of those per-seed means (over states when there is one seed). Core-min: stage 1 (pruning + fine-tune) + distillation, wall "
         "minutes x threads, learning-curve evaluations not counted. Latency: whole sampler in "
         "ONNX Runtime, CPU, batch 1, one thread, all rows timed round-robin in one process; ≈: "
         f"timed as its {LATENCY_GRAPH_NFE}-step graph and scaled.",
