@@ -365,3 +365,28 @@ def test_other_teacher_step_is_refused(
     with pytest.raises(ValueError, match="teacher.step"):
         table2.score_table([d], root / "teacher", seeds=(0,), out=None, cache=None, **FAST)
     assert count.calls == 0  # refused before any rollout
+
+
+def test_teacher_samplers_section_of_the_committed_audit() -> None:
+    sec = table2.teacher_samplers_section(table2.TEACHER_SAMPLERS)
+    raw = json.loads(table2.TEACHER_SAMPLERS.read_text())
+    assert sec["command"] == raw["command"] and sec["teacher_step"] == raw["teacher"]["step"]
+    by = {r["row"]: r for r in sec["rows"]}
+    assert by["ddpm-100"]["retention_vs_ddpm100"] == pytest.approx(1.0)
+    ref = next(r for r in raw["rows"] if r["row"] == "ddpm-100")
+    for r in raw["rows"]:
+        if not r["seeds"]:
+            continue
+        common = [s for s in r["seeds"] if s in ref["seeds"]]
+        mine = np.mean([r["per_seed_mean"][r["seeds"].index(s)] for s in common])
+        theirs = np.mean([ref["per_seed_mean"][ref["seeds"].index(s)] for s in common])
+        assert by[r["row"]]["retention_vs_ddpm100"] == pytest.approx(mine / theirs)
+        assert by[r["row"]]["paired_seeds"] == len(common)
+    data = {"header": {"command": "c", "started": "s", "finished": "f", "machine": {},
+                       "load_avg_1m_start": 1.0, "load_avg_1m_end": 1.0,
+                       "teacher": {"path": "t", "step": 1}, "states_file": "x",
+                       "state_sets": {}, "splits": [], "seeds": [0], "threads": 1,
+                       "max_steps": 300, "retention": "r"},
+            "rows": [], "targets": table2.check_targets([]), "teacher_samplers": sec}
+    md = table2.markdown(data)
+    assert "| `ddim-100-clipeps` |" in md and "missing (no row)" in md

@@ -812,10 +812,13 @@ def score_table(
         f"seed {BOOTSTRAP_SEED})",
         "cache": None if cache_dir is None else _rel(cache_dir),
     }
+    audit = teacher_samplers_section(teacher_samplers)
+    if audit is not None:  # the audit is read, not re-run: say whether it is this teacher
+        audit["same_teacher_step_as_table"] = audit["teacher_step"] == teacher.meta.get("step")
     data = {
         "rows": rows,
         "targets": check_targets(rows),
-        "teacher_samplers": teacher_samplers_section(teacher_samplers),
+        "teacher_samplers": audit,
         "header": header,
         "latency": lat,
         "students": [
@@ -934,7 +937,10 @@ def markdown(data: dict[str, Any]) -> str:
             "",
             "## Teacher samplers (`" + ts["file"] + "`)",
             "",
-            f"Command: `{ts['command']}`; teacher step {ts['teacher_step']}, "
+            f"Command: `{ts['command']}`; teacher step {ts['teacher_step']}"
+            + ("" if ts.get("same_teacher_step_as_table", True) else
+               " (**not the table's teacher step**)")
+            + ", "
             f"{ts['n_states']} test states; 'vs DDPM-100' is paired with the audit's own "
             "DDPM-100 row on the seeds both measured.",
             "",
