@@ -242,8 +242,8 @@ def is_saved_dir(model: str | None) -> bool:
 
 def pruned_spec(directory: str, factory: str | None, batch: int) -> Any:
     """The spec of a model saved by ``save_pruned`` in ``directory``: ``factory`` builds the
-    unpruned architecture (``prune.json`` does not record constructor arguments), which
-    ``load_pruned`` cuts and loads.
+    unpruned architecture, which ``load_pruned`` cuts and loads; without ``factory`` the
+    directory must describe its model (``prune.json`` format 3, a bundled family).
 
     >>> pruned_spec(".", None, 1)  # doctest: +ELLIPSIS
     Traceback (most recent call last):
@@ -260,28 +260,58 @@ def pruned_spec(directory: str, factory: str | None, batch: int) -> Any:
             f"MODEL {directory}: expected a directory written by save_pruned (prune.json and "
             "model.safetensors), found no prune.json"
         )
+    label = f"{src.name or directory} (pruned)"
     if not factory:
-        raise CLIError(
-            f"MODEL {directory}: a saved pruned model needs its unpruned architecture: pass "
-            "--model package.module:factory (a factory building the unpruned model; "
-            "prune.json does not record constructor arguments)"
-        )
+        if saved_meta(directory).model is None:
+            raise CLIError(
+                f"MODEL {directory}: a saved pruned model needs its unpruned architecture: pass "
+                "--model package.module:factory (a factory building the unpruned model; this "
+                "prune.json records no constructor arguments)"
+            )
+        try:
+            base, result = load_pruned(src)
+        except ValidationError:
+            raise
+        except (ValueError, TypeError) as err:
+            raise CLIError(f"MODEL {directory}: {_flat(err)}") from None
+        return _spec_of(base, None, None, label, batch, notes=[_kept_note(directory, result)])
     made, adapter, inputs = _unpack_factory(load_factory(factory), factory)
     base = made if isinstance(made, nn.Module) else made.policy
-    label = f"{src.name or directory} (pruned)"
     try:
         _, result = load_pruned(base, src)
     except ValidationError:
         raise
     except (ValueError, TypeError) as err:
         raise CLIError(f"MODEL {directory}: {_flat(err)}") from None
-    note = "pruned model from {}: kept {}".format(
-        directory, ", ".join(f"{g}: {k}" for g, k in result.kept.items())
-    )
+    note = _kept_note(directory, result)
     if not isinstance(made, nn.Module):  # a PolicySpec: its sampler holds the cut policy
         made.name, made.batch, made.notes = label, batch, [*made.notes, note]
         return made
     return _spec_of(base, adapter, inputs, label, batch, notes=[note])
+
+
+def _kept_note(directory: str, result: Any) -> str:
+    kept = ", ".join(f"{g}: {k}" for g, k in result.kept.items())
+    return f"pruned model from {directory}: kept {kept}"
+
+
+def saved_meta(directory: str) -> Any:
+    """:func:`policyprune.read_prune_meta` of a saved directory, with the CLI's one-line
+    errors.
+
+    >>> saved_meta(".")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    policyprune.errors.CorruptArtifact: ...model.safetensors: expected file 'model.safetensors', ...
+    """
+    from .prune.storage import read_prune_meta
+
+    try:
+        return read_prune_meta(directory)
+    except ValidationError:
+        raise
+    except (ValueError, TypeError) as err:
+        raise CLIError(f"MODEL {directory}: {_flat(err)}") from None
 
 
 def resolve_spec(model: str | None, factory: str | None, batch: int) -> Any:
@@ -545,13 +575,15 @@ def run_export(args: argparse.Namespace) -> int:
 
     _check_out(args.out, "--out path", SUFFIX[args.format])
     _check_what_if(args.scheme, args.score)
-    spec = _what_if(
-        resolve_spec(args.model, args.factory, args.batch),
-        args.scheme,
-        args.score,
-        args.sampler,
-        args.nfe,
-    )
+    spec = resolve_spec(args.model, args.factory, args.batch)
+    meta = saved_meta(str(args.model)) if is_saved_dir(args.model) else None
+    if meta is not None and (meta.schedule is not None or meta.sampler is not None):
+        # the saved sampler settings and schedule, --sampler / --nfe taking precedence
+        spec = _saved_sampler(
+            _what_if(spec, args.scheme, args.score, None, None), meta, args.sampler, args.nfe
+        )
+    else:
+        spec = _what_if(spec, args.scheme, args.score, args.sampler, args.nfe)
     result = export(
         spec.sampler,
         args.out,
@@ -567,6 +599,8 @@ def run_export(args: argparse.Namespace) -> int:
         f"wrote {result.path} ({info['size_bytes'] / 1e6:.1f} MB, {info['precision']}, "
         f"NFE {result.nfe}, {result.seconds:.0f} s)"
     )
+    print(f"  {baked_sampler_line(spec.sampler)}")
+    print(f"  schedule: {baked_schedule_line(spec.sampler.schedule, meta)}")
     for t in info["inputs"] + info["outputs"]:
         print(f"  {t['name']}: {t['dtype']} {t['shape']}")
     print(f"  ops: {ops}")
@@ -578,6 +612,72 @@ def run_export(args: argparse.Namespace) -> int:
     else:
         print(f"  {result.note}")
     return 0
+
+
+def _saved_sampler(spec: Any, meta: Any, kind: str | None, nfe: int | None) -> Any:
+    """``spec`` with the sampler a saved directory describes (its schedule, its sampler kind,
+    NFE and options); ``kind`` / ``nfe`` given on the command line replace the saved ones
+    (the saved options then apply only when the kind is the saved one)."""
+    from dataclasses import replace
+
+    from .sampling.registry import build_sampler
+
+    saved = dict(meta.sampler or {})
+    saved_kind = saved.pop("kind", None)
+    saved_nfe = saved.pop("nfe", None)
+    kind = kind or saved_kind or ("consistency" if nfe else None)
+    same = kind == saved_kind
+    options = saved if same else {}
+    try:
+        smp = build_sampler(
+            spec.policy,
+            spec.adapter,
+            kind,
+            nfe or (saved_nfe if same else None),
+            meta.schedule,
+            **options,
+        )
+    except ValidationError:
+        raise
+    except (ValueError, TypeError) as err:
+        raise CLIError(f"the sampler saved with the model: {_one_line(err)}") from None
+    return replace(spec, sampler=smp, notes=list(spec.notes))
+
+
+def baked_sampler_line(sampler: Any) -> str:
+    """What an export bakes in: the sampler class, its NFE, skip and grid positions.
+
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion, DPTAdapter
+    >>> from policyprune.sampling.registry import build_sampler
+    >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=1,
+    ...     n_head=2, n_emb=16, causal_attn=True)
+    >>> baked_sampler_line(build_sampler(m, DPTAdapter(), "consistency", 2, skip=10))
+    'sampler: ConsistencySampler, NFE 2, skip 10, positions [100, 50]'
+    """
+    skip = getattr(sampler, "skip", 1)  # the ODE / DDPM samplers walk the full grid
+    positions = getattr(sampler, "positions", None)
+    where = f", positions {list(positions)}" if positions is not None else ""
+    return f"sampler: {type(sampler).__name__}, NFE {sampler.nfe}, skip {skip}{where}"
+
+
+def baked_schedule_line(schedule: Any, meta: Any) -> str:
+    """The schedule an export bakes in and where it came from: ``meta`` is the saved
+    directory's :class:`~policyprune.prune.storage.PruneMeta` (``None``: not a saved directory).
+
+    >>> from policyprune.sampling.schedules import DiscreteSchedule
+    >>> from policyprune.prune.storage import PruneMeta
+    >>> from policyprune import PruneResult
+    >>> r = PruneResult("dpt", "1:2", {"decoder": [0]}, {"decoder": 2})
+    >>> baked_schedule_line(DiscreteSchedule.make(100), PruneMeta(r, None, None, None))
+    'default 100-step squaredcos schedule (not saved with the model)'
+    """
+    if meta is None:
+        return repr(schedule)
+    if meta.schedule is not None:
+        return f"{schedule!r} (saved with the model)"
+    default = {"discrete": "squaredcos", "sigma": "exponential EDM"}.get(schedule.kind)
+    what = f"{schedule.num_steps}-step {default}" if default else repr(schedule)
+    return f"default {what} schedule (not saved with the model)"
 
 
 # ---- entry point ----------------------------------------------------------------------------

@@ -159,11 +159,32 @@ def test_analyze_a_directory_written_by_save_pruned(tmp_path, capsys):
     assert doc["model"].startswith("pruned (pruned)")
 
 
+class Stack(nn.Module):
+    """A model no bundled family describes (the generic fallback finds its blocks)."""
+
+    def __init__(self):
+        super().__init__()
+        self.blocks = nn.ModuleList(
+            [nn.TransformerEncoderLayer(16, 2, 32, dropout=0.0, batch_first=True) for _ in range(4)]
+        )
+
+    def forward(self, sample, t):
+        for block in self.blocks:
+            sample = block(sample)
+        return sample
+
+
 def test_analyze_a_directory_explains_what_it_needs(tmp_path, capsys):
     saved_pruned(tmp_path / "pruned")
-    code, _, err = run(capsys, "analyze", str(tmp_path / "pruned"), *FAST)
+    stack = Stack()
+    result = pp.selection_result(stack, "2:4", method="first")
+    pp.save_pruned(pp.apply_prune(stack, result), result, tmp_path / "generic")
+    code, _, err = run(capsys, "analyze", str(tmp_path / "generic"), *FAST)
     assert code == 2 and err.count("\n") == 1
     assert "needs its unpruned architecture: pass --model package.module:factory" in err
+    # a bundled family's directory describes its model (#19): no --model needed
+    code, _, err = run(capsys, "analyze", str(tmp_path / "pruned"), *FAST)
+    assert code == 0, err
     code, _, err = run(capsys, "analyze", str(tmp_path), "--model", f"{__name__}:tiny4", *FAST)
     assert code == 2 and "expected a directory written by save_pruned" in err
     # The wrong architecture: one line naming the directory, never a traceback.

@@ -217,7 +217,7 @@ def _describe(
         problem = _spec_problem(adapter, spec, result, state)
         if problem is not None:
             warnings.warn(
-                f"save_pruned: adapter {adapter.name!r}'s model description does not rebuild "
+                f"save_pruned: the {adapter.name!r} adapter's model description does not rebuild "
                 f"this model ({problem}); it is not saved, so loading needs the unpruned "
                 "model: load_pruned(model, dir)",
                 stacklevel=3,
