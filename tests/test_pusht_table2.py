@@ -258,7 +258,9 @@ def test_cache_reused_then_invalidated_by_new_weights(
 
 
 @pytest.mark.slow
-def test_rescore_matches_the_table(scored: tuple[Path, dict], capsys) -> None:
+def test_rescore_matches_the_table(
+    scored: tuple[Path, dict], capsys, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     root, data = scored
     by = {r["cell"]: r for r in data["rows"]}
     common = ["--splits", "test", "held_out", "--seeds", "0", "1", "--states", "2",
@@ -271,11 +273,16 @@ def test_rescore_matches_the_table(scored: tuple[Path, dict], capsys) -> None:
     assert got["per_seed_scores"] == by["lightdp-1-2-cm4"]["splits"]["held_out"][
         "per_seed_scores"]
     res = table2.main(["rescore", "--model", str(root / "teacher"), "--sampler", "ddpm-100",
-                       *common[:-2]])
+                       "--cache", str(tmp_path / "cache"), *common[:-2]])
     capsys.readouterr()
-    assert res["cells"]["teacher-ddpm-100"]["test"]["score"] == pytest.approx(
+    assert res["cells"]["teacher-ddpm100"]["test"]["score"] == pytest.approx(
         by["teacher-ddpm100"]["splits"]["test"]["score"]
     )
+    # the teacher's rescore filled the table's cache: the table rolls out the students only
+    count = Counter(monkeypatch)
+    table2.score_table([root / "students" / "1-2-learned-cd"], root / "teacher", seeds=(0, 1),
+                       out=None, cache=tmp_path / "cache", **FAST)
+    assert count.calls == 2 * 2 * 2  # cm4 + cm1, 2 splits, 2 seeds; the teacher from the cache
 
 
 def test_duplicate_cell_is_an_error(folders: Path, tmp_path: Path) -> None:

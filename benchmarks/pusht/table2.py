@@ -987,7 +987,9 @@ def rescore(
     """Per-split score / std over seeds / success of one committed model: a teacher checkpoint
     (``config.json`` + ``model.safetensors``; ``sampler`` a row name of
     :mod:`.teacher_samplers`, e.g. ``ddpm-100`` or ``ddim-10-clipeps``) or a student folder (at
-    ``nfe``, default every NFE it was trained for; its normaliser is ``teacher_dir``'s)."""
+    ``nfe``, default every NFE it was trained for; its normaliser is ``teacher_dir``'s).
+    Cells are named as in the table (``teacher-ddpm100``, ``lightdp-4-8-cm4``), so with the
+    table's ``cache`` a rescore fills (or reads) the table's cache."""
     from .teacher_samplers import ROWS
 
     if not seeds:
@@ -1012,8 +1014,10 @@ def rescore(
         rows = {r.name: r for r in ROWS}
         if sampler not in rows:
             raise InvalidValue("--sampler", f"one of {sorted(rows)}", repr(sampler))
-        plan.append((f"teacher-{sampler}", rows[sampler].sampler(teacher.model,
-                                                                 teacher.cfg.schedule()), teacher))
+        # named like the table's cells (teacher-ddpm100): with the table's --cache, a rescore
+        # of the teacher fills the table's cache
+        name = "teacher-" + sampler.replace("-", "", 1)
+        plan.append((name, rows[sampler].sampler(teacher.model, teacher.cfg.schedule()), teacher))
     else:
         raise InvalidValue(
             "--model",
