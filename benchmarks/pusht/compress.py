@@ -25,7 +25,7 @@ import copy
 import dataclasses
 import json
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -117,8 +117,15 @@ def train_denoiser(
     batch_size: int = 64,
     progress: bool = True,
     checkpoint: Path | None = None,
+    teacher: nn.Module | None = None,
+    on_step: Callable[[int, nn.Module], None] | None = None,
 ) -> nn.Module:
     """DDPM-loss training of ``model`` (and its gates); returns the EMA copy (or the model).
+
+    With ``teacher``, the regression target is the teacher's epsilon at the same noisy input
+    (output distillation, :func:`teacher_matching_loss`) instead of the drawn noise: the same
+    inputs, a target without the noise's variance. ``on_step(steps_done, ema_or_model)`` runs
+    after every step (learning curves).
 
     With gates, progress goes 0 -> 1 over ``steps`` (tau anneals) and no EMA is kept: the gated
     model carries hooks that a copy would still route through the original gates. The steps run
@@ -138,14 +145,22 @@ def train_denoiser(
         torch.manual_seed(seed * 7919 + step)
         gen["now"] = torch.Generator().manual_seed(seed * 1_000_003 + step)
 
+    def loss(batch: dict[str, Any]) -> torch.Tensor:
+        if teacher is None:
+            return diffusion_loss(model, schedule, batch, gen["now"])
+        return teacher_matching_loss(model, teacher, schedule, batch, gen["now"])
+
     fit(
         model,
-        lambda batch: diffusion_loss(model, schedule, batch, gen["now"]),
+        loss,
         Batches(data, batch_size, seed),
         opt,
         steps,
         before_step=[start_step],
         after_step=ema_step,
+        callbacks=[]
+        if on_step is None
+        else [lambda done, _: on_step(done, ema if ema is not None else model)],
         state={"model": model} if ema is None else {"model": model, "ema": ema},
         checkpoint=checkpoint,
         checkpoint_every=250,
@@ -155,6 +170,24 @@ def train_denoiser(
     )
     model.eval()
     return ema if ema is not None else model
+
+
+def teacher_matching_loss(
+    model: nn.Module,
+    teacher: nn.Module,
+    schedule: Any,
+    batch: dict[str, Any],
+    generator: torch.Generator,
+) -> torch.Tensor:
+    """MSE between the model's and the frozen teacher's epsilon at uniformly drawn timesteps
+    (the noisy inputs :func:`diffusion_loss` would draw from the same generator)."""
+    x0, cond = batch["action"], batch["cond"]["cond"]
+    noise = torch.randn(x0.shape, generator=generator)
+    t = torch.randint(0, schedule.num_train_timesteps, (x0.shape[0],), generator=generator)
+    x_t = schedule.add_noise(x0, noise, t + 1)  # position t + 1 is timestep t
+    with torch.no_grad():
+        target = teacher(x_t, t, cond)
+    return torch.nn.functional.mse_loss(model(x_t, t, cond), target)
 
 
 # ---- stage 1: which blocks stay -----------------------------------------------------------------

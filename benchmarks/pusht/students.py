@@ -67,6 +67,7 @@ from .compress import (
     prune_stage,
     save_stage,
     teacher_sampler,
+    train_denoiser,
 )
 from .env_runner import evaluate
 from .obs import load_lowdim
@@ -173,6 +174,64 @@ class Students:
             save_stage(pdir, model, result, meta)
             loaded = load_stage(pdir, self.mcfg)
         return loaded  # type: ignore[return-value]
+
+    def longer_stage1(
+        self,
+        scheme: str,
+        selection: str,
+        seed: int,
+        loss: str,
+        steps: int,
+        lr: float,
+        curve_every: int,
+    ) -> tuple[nn.Module, pp.PruneResult, dict[str, Any]]:
+        """Stage 1 fine-tuned ``steps`` more (``loss``: ``ddpm`` on the data, or ``kd``: the
+        teacher's epsilon as target), with an EMA and a curve of the EMA model's DDPM-100 score
+        on the curve states every ``curve_every`` steps (cached as its own stage)."""
+        base, result, base_meta = self.stage1(scheme, selection, seed)
+        key = f"{scheme.replace(':', '-')}-{selection}" + ("" if seed == 0 else f"@seed{seed}")
+        pdir = self.run / "prune" / f"{key}+{loss}{steps}"
+        loaded = load_stage(pdir, self.mcfg)
+        if loaded is not None:
+            return loaded  # type: ignore[return-value]
+        model = copy.deepcopy(base).requires_grad_(True)
+        curve: list[dict[str, Any]] = []
+        t0, paused = time.time(), [0.0]
+
+        def point(done: int, ema: nn.Module) -> None:
+            if done % curve_every and done != steps:
+                return
+            start = time.time()
+            row = {"step": done, "cpu_minutes": (start - t0 - paused[0]) / 60 * self.threads}
+            row["ddpm100"] = self.score(teacher_sampler(ema, self.mcfg, "ddpm", 100))
+            curve.append(row)
+            print(f"[{_now()}] stage1 {pdir.name}: {row}", flush=True)
+            paused[0] += time.time() - start
+
+        model = train_denoiser(
+            model,
+            self.data,
+            self.mcfg.schedule(),
+            steps,
+            lr,
+            seed + 10,
+            label=f"stage1 {loss}",
+            batch_size=Budget().batch_size,
+            progress=False,
+            teacher=self.teacher if loss == "kd" else None,
+            on_step=point,
+        )
+        spent = time.time() - t0 - paused[0]
+        meta = {
+            **base_meta,
+            "extra_finetune": {"loss": loss, "steps": steps, "lr": lr, "curve": curve},
+            "minutes": base_meta["minutes"] + spent / 60,
+            "cpu_minutes": base_meta.get("cpu_minutes", base_meta["minutes"])
+            + spent / 60 * self.threads,
+            "wall_minutes_with_curve": (time.time() - t0) / 60,
+        }
+        save_stage(pdir, model.eval(), result, meta)
+        return load_stage(pdir, self.mcfg)  # type: ignore[return-value]
 
     def score(self, sampler: nn.Module) -> dict[str, Any]:
         """Closed-loop mean score on the training-side states, seed 0."""
@@ -426,16 +485,28 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument(
         "--references", action="store_true", help="score the teacher on the curve states"
     )
+    p.add_argument(
+        "--stage1-loss",
+        choices=("ddpm", "kd"),
+        default=None,
+        help="fine-tune stage 1 longer with this loss before distilling",
+    )
+    p.add_argument("--stage1-steps", type=int, default=6000)
+    p.add_argument("--stage1-lr", type=float, default=3e-4)
     p.add_argument("--report", action="store_true")
     p.add_argument("--out", type=Path, default=RESULTS)
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
-    if a.recipes or a.references:
+    if a.recipes or a.references or a.stage1_loss:
         runner = Students(a.run, a.curve_states, a.threads, a.teacher)
         cmd = "python -m benchmarks.pusht.students " + " ".join(
             map(shlex.quote, sys.argv[1:] if argv is None else argv)
         )
         print(f"[{_now()}] {cmd}", flush=True)
+        if a.stage1_loss:
+            runner.longer_stage1(
+                a.scheme, a.selection, a.seed, a.stage1_loss, a.stage1_steps, a.stage1_lr, 2000
+            )
         if a.references:
             print(runner.references(), flush=True)
         for name in a.recipes:
