@@ -304,6 +304,9 @@ def consistency_sampler(
         skip=d["skip"],
         sigma_data=d["sigma_data"],
         time_scale=d["time_scale"],
+        # an epsilon-parameterised student read as an x0 predictor would sample garbage
+        parameterization=d.get("parameterization", "sample"),
+        eps_alpha_min=d.get("eps_alpha_min"),
     )
 
 

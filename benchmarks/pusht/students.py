@@ -56,13 +56,11 @@ from policyprune.distill import (
     DistributionMatchingConfig,
     DistributionMatchingDistiller,
 )
-from policyprune.distill.distribution_matching import GeneratorSampler
 from policyprune.train import fit
 
 from .compress import (
     Batches,
     Budget,
-    consistency_sampler,
     load_stage,
     prune_stage,
     save_stage,
@@ -139,13 +137,14 @@ def student_name(scheme: str, selection: str, recipe: str, seed: int = 0) -> str
 def build_samplers(
     model: nn.Module, mcfg: Any, kind: str, config: dict[str, Any], nfes: tuple[int, ...]
 ) -> dict[int, nn.Module]:
-    """The student's samplers by NFE: consistency (re-noising multistep) or the generator."""
-    if kind == "cd":
-        return {k: consistency_sampler(model, mcfg, k, {"distill": config}) for k in nfes}
-    positions = tuple(config["positions"])
-    return {
-        len(positions): GeneratorSampler(model, pp.get_adapter(model), mcfg.schedule(), positions)
-    }
+    """The student's samplers by NFE (``table2.student_sampler``: consistency multistep, or the
+    distribution-matching generator at its own NFE)."""
+    from .table2 import student_sampler
+
+    info = {"kind": kind, "config": config}
+    if kind != "cd":
+        nfes = (len(config["positions"]),)
+    return {k: student_sampler(model, mcfg, info, k) for k in nfes}
 
 
 class Students:

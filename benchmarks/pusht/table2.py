@@ -301,8 +301,8 @@ def student_sampler(
     schedule = cfg.schedule()
     if info["kind"] == "cd":
         d = DistillConfig.from_dict(info["config"]).resolve(schedule)
-        # compress.consistency_sampler does not pass the parameterization: an epsilon student
-        # read as an x0 predictor would be scored as a broken policy
+        # built here rather than by compress.consistency_sampler: a student may carry sampling
+        # positions / noise scale chosen after training
         sampling = info.get("sampling") or {}
         positions = (sampling.get("positions") or {}).get(str(nfe))
         return ConsistencySampler(
