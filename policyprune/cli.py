@@ -16,7 +16,8 @@ Models are presets -- discovered by asking every registered adapter for ``preset
 family is named here -- or ``--model package.module:factory`` (the factory returns an
 ``nn.Module``, ``(nn.Module, adapter_name)``, ``(nn.Module, DenoiserInputs)`` or a
 :class:`~policyprune.bench.PolicySpec`; the current directory is importable), or a directory
-written by ``save_pruned`` together with ``--model`` building its unpruned architecture.
+written by ``save_pruned`` (self-describing for the bundled families; else together with
+``--model`` building its unpruned architecture).
 
 Example (shell: ``policyprune analyze`` measures dp-t on torch, onnxruntime and coreml;
 ``policyprune analyze dp-t --scheme 2:8 --nfe 4 --compare --json out.json`` compares it with a
@@ -316,7 +317,8 @@ def saved_meta(directory: str) -> Any:
 
 def resolve_spec(model: str | None, factory: str | None, batch: int) -> Any:
     """A :class:`PolicySpec` from a preset name, a ``--model`` factory, or a directory
-    written by ``save_pruned`` (with ``--model`` building the unpruned architecture).
+    written by ``save_pruned`` (with ``--model`` building the unpruned architecture, unless
+    the directory describes its model).
 
     >>> resolve_spec("dp-t-lowdim", None, batch=1).network_calls
     100
@@ -391,7 +393,8 @@ def _model_args(p: argparse.ArgumentParser) -> None:
         nargs="?",
         metavar="MODEL",
         help=f"a preset name (default {DEFAULT_MODEL}; see --list-models), or a directory "
-        "written by save_pruned (give --model to build its unpruned architecture)",
+        "written by save_pruned (give --model to build its unpruned architecture when its "
+        "prune.json does not describe it)",
     )
     p.add_argument(
         "--model",

@@ -277,3 +277,51 @@ def test_analyze_a_self_describing_directory_needs_no_factory(tmp_path, capsys):
     assert main(["analyze", str(out), "--json", str(path), *fast]) == 0, capsys.readouterr()
     doc = json.loads(path.read_text())
     assert doc["params_total"] == sum(p.numel() for p in model.parameters())
+
+
+@pytest.mark.slow
+def test_a_real_export_of_a_saved_directory_bakes_in_its_schedule(tmp_path, capsys):
+    model, result = pruned("dpt")
+    _, _, schedule, sampler = FAMILIES["dpt"]
+    out = pp.save_pruned(model, result, tmp_path / "p", schedule=schedule, sampler=sampler)
+    onnx = tmp_path / "p.onnx"
+    assert main(["export", str(out), "--out", str(onnx), "--draws", "1"]) == 0
+    printed = capsys.readouterr().out
+    assert onnx.is_file() and "parity: max abs err" in printed
+    assert "sampler: ConsistencySampler, NFE 2, skip 5, positions [50, 25]" in printed
+    assert f"schedule: {schedule!r} (saved with the model)" in printed
+
+
+def test_the_base_adapter_describes_nothing():
+    base = pp.Adapter()
+    assert base.model_spec(tiny_dpt(2)) is None
+    with pytest.raises(NotImplementedError, match=r"pass the unpruned model: load_pruned"):
+        base.build_model({"class": "TransformerForDiffusion", "kwargs": {}})
+    # a bundled adapter refuses another family's description, naming what it expected
+    spec = pp.get_adapter("dpt").model_spec(tiny_dpt(2))
+    with pytest.raises(InvalidValue, match="GCDenoiser"):
+        pp.get_adapter("mode").build_model(spec)
+    with pytest.raises(InvalidValue, match="depth of dpt block group"):
+        pp.get_adapter("dpt").model_spec(tiny_dpt(2), {"blocks": 2})
+
+
+def test_the_save_time_check_leaves_the_random_stream_alone(tmp_path):
+    model, result = pruned("dpt")
+    torch.manual_seed(123)
+    pp.save_pruned(model, result, tmp_path / "p")
+    after = torch.rand(3)
+    torch.manual_seed(123)
+    assert torch.equal(after, torch.rand(3))
+
+
+def test_large_models_are_checked_on_the_meta_device(tmp_path, monkeypatch):
+    from policyprune.prune import storage
+
+    monkeypatch.setattr(storage, "_PROBE_ON_CPU", 0)  # every model counts as large
+    model, result = pruned("mode")
+    out = pp.save_pruned(model, result, tmp_path / "p")
+    assert pp.read_prune_meta(out).model is not None
+    model.inner_model.action_emb = nn.Linear(3, 16)  # the kwargs say embed_dim=32
+    with pytest.warns(UserWarning, match=r"does not rebuild this model \(inner_model\."):
+        out = pp.save_pruned(model, result, tmp_path / "q")
+    assert pp.read_prune_meta(out).model is None

@@ -71,6 +71,8 @@ _KEPT_KEY = "policyprune.kept"
 #: weights metadata: sha256 of prune.json's model / schedule / sampler block (version 3)
 _META_KEY = "policyprune.meta"
 _PASS_MODEL = "pass the unpruned model: load_pruned(model, dir)"
+#: saved models up to this many elements are rebuilt on the CPU to check their description
+_PROBE_ON_CPU = 10_000_000
 #: files of the previous per-file atomic writes that a killed save could leave in the folder
 _LEGACY_TEMP = re.compile(r"^\.(model|prune)\..*\.tmp(\.safetensors|\.json)?$|^\.tmp\w+$")
 _RESAVE = "save the model again with save_pruned (or restore the directory from a backup)"
@@ -242,9 +244,14 @@ def _describe(
 def _spec_problem(
     adapter: Adapter, spec: Any, result: PruneResult, state: Mapping[str, Tensor]
 ) -> str | None:
-    # Built on the meta device (no memory, no init cost) and cut as load_pruned will cut it.
+    # Built and cut as load_pruned will. A large model is built on the meta device (no memory,
+    # no init); a small one on the CPU, which is faster than the meta path's first use (it
+    # imports torch._dynamo, ~1.5 s).
+    size = sum(v.numel() for v in state.values())
+    device = torch.device("meta" if size > _PROBE_ON_CPU else "cpu")
     try:
-        with warnings.catch_warnings(), torch.device("meta"):
+        # fork_rng: a save must not move the caller's random stream (the probe's init draws)
+        with warnings.catch_warnings(), torch.random.fork_rng(devices=[]), device:
             warnings.simplefilter("ignore")
             probe = adapter.build_model(spec)
         apply_prune(probe, result, adapter)
@@ -571,6 +578,7 @@ def load_pruned(
     if directory is None:
         if isinstance(unpruned, nn.Module):
             raise TypeError("load_pruned(unpruned, directory): missing the directory")
+        check_type("directory", unpruned, (str, os.PathLike), "a directory written by save_pruned")
         directory, model = unpruned, None
     else:
         check_type("unpruned", unpruned, nn.Module, "a fresh, unpruned nn.Module")
