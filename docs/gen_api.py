@@ -24,9 +24,11 @@ SECTIONS: dict[str, list[str]] = {
     "policyprune.prune.scheme": ["plan_scheme", "parse_runs", "keep_masks", "NMRun"],
     "policyprune.prune.width": ["prune_mlp_width"],
     "policyprune.sampling.schedules": ["DiscreteSchedule", "EDMSchedule"],
+    "policyprune.sampling.flow": ["FlowSchedule"],
     "policyprune.sampling.solvers": ["get_solver"],
     "policyprune.sampling": [
         "ConsistencySampler", "DDIMSampler", "DDPMSampler", "DPMSolverSampler", "EDMSampler",
+        "FlowSampler",
     ],
     "policyprune.sampling.registry": ["build_sampler", "sampler_kind"],
     "policyprune.distill": ["distill"],

@@ -40,7 +40,7 @@ from torch import Tensor, nn
 from .errors import InvalidType, InvalidValue, check_int
 
 Conditioning = dict[str, Any]
-TimeKind = Literal["discrete", "sigma"]
+TimeKind = Literal["discrete", "sigma", "flow"]
 
 
 @dataclass(frozen=True)
@@ -296,7 +296,8 @@ class Adapter:
     """
 
     name: ClassVar[str] = ""
-    #: "discrete" (integer DDPM step index, as DP-T) or "sigma" (continuous EDM noise level).
+    #: "discrete" (integer DDPM step index, as DP-T), "sigma" (continuous EDM noise level) or
+    #: "flow" (a flow-matching time, float).
     time_kind: ClassVar[TimeKind] = "discrete"
 
     def __init_subclass__(cls, **kwargs: Any) -> None:

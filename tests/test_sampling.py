@@ -432,8 +432,8 @@ def test_registry_kinds_classes_and_reexport():
         2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=1, n_head=2, n_emb=16, causal_attn=True
     )
     for kind, cls in registry.SAMPLER_CLASSES.items():
-        if kind == "edm":
-            continue  # a sigma kind: needs an EDM adapter
+        if kind in ("edm", "flow"):
+            continue  # a sigma / flow kind: needs an EDM / flow adapter (tests/test_flow.py)
         s = registry.build_sampler(m, DPTAdapter(), kind, 4)
         assert type(s) is cls and registry.sampler_kind(s) == kind and s.nfe == 4
     s = registry.build_sampler(m, DPTAdapter(), "ddim", 10, eta=0.5, clipped_eps=True)

@@ -19,8 +19,9 @@ from ..sampling.solvers import SOLVERS, STOCHASTIC, default_skip, get_solver
 
 LOSSES = ("l2", "huber")
 EMA_SCHEDULES = ("linear", "cosine")
-#: How the student's raw output ``F`` is read: as x0 (``sample``) or as epsilon.
-PARAMETERIZATIONS = ("sample", "epsilon")
+#: How the student's raw output ``F`` is read: as x0 (``sample``), as epsilon, or as a flow
+#: velocity (flow-matching teachers).
+PARAMETERIZATIONS = ("sample", "epsilon", "velocity")
 #: How the grid interval ``n -> n + k`` of each example is drawn.
 INTERVAL_SAMPLINGS = ("uniform", "lognormal")
 #: Per-interval loss weights: none, or ``1 / (sigma_{n+k} - sigma_n)`` (iCT).
@@ -46,7 +47,8 @@ class DistillConfig:
     Args:
         skip: solver skip interval ``k`` in schedule positions; must divide the schedule's step
             count. ``None``: ``num_steps // 10`` when 10 divides it (DP-T: 10), else 1 (EDM).
-        solver: ``"ddim"`` (discrete) or ``"euler"`` / ``"heun"`` (EDM); ``None``: ddim / heun.
+        solver: ``"ddim"`` (discrete) or ``"euler"`` / ``"heun"`` (EDM, flow); ``None``: ddim
+            / heun / euler (flow).
         loss: ``"l2"`` (mean squared error) or ``"huber"`` (pseudo-Huber per sample,
             ``sqrt(|d|^2 + c^2) - c``).
         huber_c: pseudo-Huber ``c``; ``None``: ``0.00054 * sqrt(numel per sample)`` (iCT).
@@ -70,6 +72,10 @@ class DistillConfig:
         parameterization: ``"sample"`` (``F`` read as x0, the paper's) or ``"epsilon"`` (``F``
             read as epsilon and turned into x0 with the teacher's conversion and clipping, so a
             student copied from an epsilon teacher starts as its denoiser); DDPM teachers only.
+            ``"velocity"`` (flow teachers only): ``F`` read as the flow velocity,
+            ``f = x - sigma dx/dsigma`` (the exact boundary: ``sigma_data`` and ``time_scale``
+            are not used), so a student copied from the teacher starts as its one-step Euler
+            x0 estimate.
         eps_alpha_min: with ``parameterization="epsilon"``: the denominator ``sqrt(abar)`` of
             ``x0 = (x - sqrt(1 - abar) eps) / sqrt(abar)`` clamped from below to this value;
             ``None``: no clamp (exactly the teacher's conversion).
@@ -201,8 +207,21 @@ class DistillConfig:
             raise InvalidType(
                 "schedule",
                 "a DiscreteSchedule for parameterization='epsilon' (an EDM teacher already "
-                "outputs x0: use 'sample')",
+                "outputs x0: use 'sample'; a flow teacher outputs a velocity: use 'velocity')",
                 type(schedule).__name__,
+            )
+        if self.parameterization == "velocity" and schedule.kind != "flow":
+            raise InvalidType(
+                "schedule",
+                "a FlowSchedule for parameterization='velocity'",
+                type(schedule).__name__,
+            )
+        if self.loss_weighting == "inverse_dt" and schedule.kind == "flow":
+            raise InvalidValue(
+                "loss_weighting",
+                "'uniform' for a FlowSchedule (its top interval ends at pure noise, an "
+                "infinite EDM-equivalent sigma, so 'inverse_dt' would give it weight 0)",
+                repr(self.loss_weighting),
             )
         return dataclasses.replace(
             self,

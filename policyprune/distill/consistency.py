@@ -28,7 +28,12 @@ scaled time ``tau = time_scale * u(n)`` (``c_skip = 1``, ``c_out = 0`` exactly a
   gets the same time input as the teacher (the DDPM timestep / the EDM sigma).
 * discrete schedules: ``u(n) = n``, the number of DDPM steps from clean data (timestep + 1), and
   ``time_scale = 10`` as LCM; EDM: ``u(n) = sigma_n``, ``time_scale = 10`` too, so that ``c_out``
-  is ~1 above sigma ~0.3 and an x0-predicting EDM wrapper starts close to ``f``.
+  is ~1 above sigma ~0.3 and an x0-predicting EDM wrapper starts close to ``f``; flow schedules:
+  ``u(n) = sigma_n`` in [0, 1].
+* flow-matching teachers with ``parameterization="velocity"``: ``F`` is read as the flow
+  velocity and ``f = x - sigma_n dx/dsigma`` (``c_skip = 1``, ``c_out = -sigma_n`` up to the
+  convention's sign), the flow's exact x0, so a student copied from the teacher starts as its
+  one-step Euler sampler (``docs/method.md``, "Flow-matching teachers").
 
 EMA target: a deep copy of the (unwrapped) student made at construction, ``requires_grad=False``,
 eval mode. ``update_target()`` does ``target = mu * target + (1 - mu) * student`` with
@@ -106,7 +111,8 @@ SEED_MULTIPLIERS = (0x9E3779B97F4A7C15, 0xBF58476D1CE4E5B9, 0x94D049BB133111EB)
 
 def noise_levels(schedule: Schedule, positions: list[int]) -> list[float]:
     """The EDM-equivalent noise level ``sigma = b / a`` of ``x = a x0 + b eps`` at each
-    position (DDPM: ``sqrt((1 - abar) / abar)``; EDM: sigma itself; 0 at the clean position).
+    position (DDPM: ``sqrt((1 - abar) / abar)``; EDM: sigma itself; 0 at the clean position;
+    ``inf`` where ``a = 0``, a flow schedule's pure-noise end).
 
     >>> from policyprune.sampling.schedules import EDMSchedule
     >>> noise_levels(EDMSchedule([0.5, 2.0]), [0, 1, 2])
@@ -115,7 +121,7 @@ def noise_levels(schedule: Schedule, positions: list[int]) -> list[float]:
     out = []
     for n in positions:
         a, b = schedule.noise_values(n)
-        out.append(b / a)
+        out.append(b / a if a > 0 else math.inf)
     return out
 
 
@@ -377,6 +383,12 @@ class ConsistencyDistiller:
         check_denoiser_output(x, raw, who)
         if self.config.parameterization == "epsilon":
             raw = self.eps_to_x0(raw, x, n)  # (B, ...)
+        elif self.config.parameterization == "velocity":
+            # the flow's exact x0 from (x, v): c_skip = 1, c_out = -sigma (dx/dsigma = F);
+            # at the clean position f = x whatever F is there (a network singular at t = 0)
+            n = n.to(x.device)
+            clean = (n == 0).reshape((-1,) + (1,) * (x.ndim - 1))
+            return torch.where(clean, x, self.schedule.to_x0(raw, x, n))  # (B, ...)
         sigma_data = float(self.config.sigma_data)  # type: ignore[arg-type]
         c_skip, c_out = self.schedule.boundary_scalings(
             n.to(x.device), sigma_data, self.config.time_scale, dtype=x.dtype

@@ -1,6 +1,7 @@
 """Sampling from a diffusion policy: noise schedules, ODE solvers and the exportable samplers.
 
 Modules: :mod:`.schedules` (DDPM :class:`DiscreteSchedule`, :class:`EDMSchedule`),
+:mod:`.flow` (flow-matching :class:`FlowSchedule`),
 :mod:`.solvers` (deterministic steps between schedule positions: DDIM, DPM-Solver++(2M),
 Euler, Heun), :mod:`.samplers` (``nn.Module`` samplers that export as one graph),
 :mod:`.registry` (sampler kind -> class, :func:`build_sampler`, the teacher defaults).
@@ -13,6 +14,7 @@ Example:
 
 from __future__ import annotations
 
+from .flow import FlowSchedule
 from .registry import SAMPLER_CLASSES, SAMPLERS, TEACHERS, build_sampler, sampler_kind
 from .samplers import (
     ConsistencySampler,
@@ -20,6 +22,7 @@ from .samplers import (
     DDPMSampler,
     DPMSolverSampler,
     EDMSampler,
+    FlowSampler,
     Sampler,
     check_kinds,
 )
@@ -36,6 +39,8 @@ __all__ = [
     "DiscreteSchedule",
     "EDMSchedule",
     "EDMSampler",
+    "FlowSampler",
+    "FlowSchedule",
     "Sampler",
     "Schedule",
     "build_sampler",

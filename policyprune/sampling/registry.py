@@ -22,12 +22,14 @@ from torch import nn
 
 from ..adapter import Adapter
 from ..errors import InvalidValue, check_int
+from .flow import FlowSchedule
 from .samplers import (
     ConsistencySampler,
     DDIMSampler,
     DDPMSampler,
     DPMSolverSampler,
     EDMSampler,
+    FlowSampler,
     Sampler,
 )
 from .schedules import DiscreteSchedule, EDMSchedule, Schedule
@@ -40,20 +42,28 @@ SAMPLER_CLASSES: dict[str, type[Sampler]] = {
     "dpmpp_2m": DPMSolverSampler,
     "edm": EDMSampler,
     "consistency": ConsistencySampler,
+    "flow": FlowSampler,
 }
 #: The kinds, in the table's order.
 SAMPLERS: tuple[str, ...] = tuple(SAMPLER_CLASSES)
 #: Kinds that sample the teacher itself: asked for more steps than the default grid has, they
 #: get a grid with that many steps.
-TEACHER_KINDS: tuple[str, ...] = ("ddpm", "ddim", "dpmpp_2m", "edm")
+TEACHER_KINDS: tuple[str, ...] = ("ddpm", "ddim", "dpmpp_2m", "edm", "flow")
 #: The teacher sampler and NFE used when none is named, by the adapter's time kind:
-#: DDPM-style discrete teachers run 100 steps (DP-T), EDM teachers 10 (MDT-V, MoDE).
-TEACHERS: dict[str, tuple[str, int]] = {"discrete": ("ddpm", 100), "sigma": ("edm", 10)}
+#: DDPM-style discrete teachers run 100 steps (DP-T), EDM teachers 10 (MDT-V, MoDE), flow
+#: teachers 10 Euler steps (pi0, SmolVLA).
+TEACHERS: dict[str, tuple[str, int]] = {
+    "discrete": ("ddpm", 100),
+    "sigma": ("edm", 10),
+    "flow": ("flow", 10),
+}
 
 
 def default_schedule(adapter: Adapter, num_steps: int | None = None) -> Schedule:
     """The schedule a sampler gets when none is given: 100-step cosine DDPM (DP-T's) for
-    discrete adapters, a 10-point exponential EDM grid for sigma adapters.
+    discrete adapters, a 10-point exponential EDM grid for sigma adapters, a 10-step uniform
+    :class:`~policyprune.sampling.flow.FlowSchedule` (``noise_at_1``, time scale 1) for flow
+    adapters.
 
     >>> from policyprune.adapters.dpt import DPTAdapter
     >>> default_schedule(DPTAdapter()).num_steps
@@ -61,6 +71,8 @@ def default_schedule(adapter: Adapter, num_steps: int | None = None) -> Schedule
     """
     if adapter.time_kind == "sigma":
         return EDMSchedule.exponential(num_steps or TEACHERS["sigma"][1])
+    if adapter.time_kind == "flow":
+        return FlowSchedule(num_steps or TEACHERS["flow"][1])
     return DiscreteSchedule.make(num_steps or TEACHERS["discrete"][1], clip_sample=1.0)
 
 
@@ -87,7 +99,7 @@ def build_sampler(
     Traceback (most recent call last):
     ...
     policyprune.errors.InvalidValue: sampler: expected one of ['ddpm', 'ddim', 'dpmpp_2m', \
-'edm', 'consistency'], got 'rk4'
+'edm', 'consistency', 'flow'], got 'rk4'
     """
     teacher_kind, teacher_nfe = TEACHERS[adapter.time_kind]
     if kind is not None and not isinstance(kind, str):

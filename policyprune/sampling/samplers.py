@@ -17,7 +17,8 @@ policy in eval mode before sampling or exporting.
 Classes: :class:`ConsistencySampler` (multistep consistency sampling of a distilled student),
 :class:`DDIMSampler` (eta 0: deterministic; eta > 0: stochastic), :class:`DDPMSampler` (discrete
 teachers), :class:`DPMSolverSampler` (DPM-Solver++(2M), either kind), :class:`EDMSampler` (EDM
-teachers, Euler or Heun). ``clipped_eps=True`` (DDIM, DPM-Solver++) re-derives epsilon from the
+teachers, Euler or Heun), :class:`FlowSampler` (flow-matching teachers, Euler or Heun on an
+NFE-step grid). ``clipped_eps=True`` (DDIM, DPM-Solver++) re-derives epsilon from the
 clipped x0 (diffusers' ``use_clipped_model_output=True``).
 
 Example:
@@ -41,7 +42,8 @@ import torch
 from torch import Tensor, nn
 
 from ..adapter import Adapter, Conditioning, check_denoiser_output
-from ..errors import InvalidType, InvalidValue, check_real, is_int
+from ..errors import InvalidType, InvalidValue, check_int, check_real, is_int
+from .flow import FlowSchedule
 from .schedules import DiscreteSchedule, EDMSchedule, Schedule
 from .solvers import (
     DDIMSolver,
@@ -185,8 +187,10 @@ class ConsistencySampler(Sampler):
             not only the training grid's); ``None``: ``nfe`` evenly spread grid points.
         noise_scale: factor on the initial noise (1: the schedule's own scale; < 1 starts from
             a narrower noise, as some consistency samplers do).
-        parameterization: ``"sample"`` (``F`` read as x0) or ``"epsilon"`` (``F`` read as
-            epsilon, x0 derived with the schedule's clipping), as ``DistillConfig``.
+        parameterization: ``"sample"`` (``F`` read as x0), ``"epsilon"`` (``F`` read as
+            epsilon, x0 derived with the schedule's clipping) or ``"velocity"`` (flow
+            schedules: ``F`` read as the flow velocity, ``f = x - sigma dx/dsigma``, the exact
+            boundary without ``sigma_data`` / ``time_scale``), as ``DistillConfig``.
         eps_alpha_min: with ``"epsilon"``: lower clamp of the ``sqrt(abar)`` denominator.
 
     A distiller builds one on its EMA target (``distiller.sampler(nfe=4)``); built directly:
@@ -227,9 +231,17 @@ class ConsistencySampler(Sampler):
             raise InvalidValue("nfe", "an int >= 1 (or positions=)", "None")
         scale = check_real("noise_scale", noise_scale, low=0, low_open=True)
         check_real("eps_alpha_min", eps_alpha_min, low=0, low_open=True, optional=True)
-        if parameterization not in ("sample", "epsilon"):
+        if parameterization not in ("sample", "epsilon", "velocity"):
             raise InvalidValue(
-                "parameterization", "one of ['sample', 'epsilon']", repr(parameterization)
+                "parameterization",
+                "one of ['sample', 'epsilon', 'velocity']",
+                repr(parameterization),
+            )
+        if parameterization == "velocity" and not isinstance(schedule, FlowSchedule):
+            raise InvalidType(
+                "schedule",
+                "a FlowSchedule (parameterization='velocity')",
+                type(schedule).__name__,
             )
         if parameterization == "epsilon" and not isinstance(schedule, DiscreteSchedule):
             raise InvalidType(
@@ -256,7 +268,10 @@ class ConsistencySampler(Sampler):
         # (t, c_skip, c_out, a_next, b_next) per step, python floats.
         self._steps: list[tuple[Any, float, float, float, float]] = []
         for i, n in enumerate(self.positions):
-            c_skip, c_out = schedule.boundary_values(n, sd, time_scale)
+            if parameterization == "velocity":
+                c_skip, c_out = schedule.x0_coeffs(n)  # type: ignore[attr-defined]
+            else:
+                c_skip, c_out = schedule.boundary_values(n, sd, time_scale)
             nxt = self.positions[i + 1] if i + 1 < nfe else 0
             a, b = schedule.noise_values(nxt)
             self._steps.append((schedule.t_value(n), c_skip, c_out, a, b))
@@ -471,6 +486,48 @@ class EDMSampler(_ODESampler):
         return self.nfe * self.solver.calls - (self.solver.calls - 1)
 
 
+class FlowSampler(_ODESampler):
+    """A flow-matching teacher's ODE sampler: ``nfe`` Euler (or Heun) steps from pure noise.
+
+    The steps are the ``nfe``-step grid of ``schedule``'s family
+    (:meth:`~policyprune.sampling.flow.FlowSchedule.with_steps`: same time convention, time
+    scale and shift), so any NFE works; with ``nfe = schedule.num_steps`` it is the
+    schedule's own grid. ``solver="heun"`` makes 2 network calls per step except the last,
+    which is an Euler step into the clean position (the network is not evaluated there).
+
+    >>> from policyprune.adapter import Adapter
+    >>> from policyprune.sampling.flow import FlowSchedule
+    >>> class Flow(Adapter):  # a stand-in whose velocity is noise - x0 for x0 = 0
+    ...     name, time_kind = "flow-demo", "flow"
+    ...     def denoise(self, policy, x, t, cond): return x / t[:, None]
+    ...     def action_shape(self, policy): return (2,)
+    >>> s = FlowSampler(torch.nn.Identity(), Flow(), FlowSchedule(10), nfe=3)
+    >>> s.schedule.num_steps, s.network_calls, s(torch.ones(4, 2), {}).abs().max().item()
+    (3, 3, 0.0)
+    """
+
+    def __init__(
+        self,
+        policy: nn.Module,
+        adapter: Adapter,
+        schedule: Schedule,
+        nfe: int,
+        solver: str = "euler",
+    ) -> None:
+        if not isinstance(schedule, FlowSchedule):
+            raise InvalidType("schedule", "a FlowSchedule", type(schedule).__name__)
+        solvers = {"euler": EulerSolver, "heun": HeunSolver}
+        if solver not in solvers:
+            raise InvalidValue("solver", f"one of {sorted(solvers)}", repr(solver))
+        nfe = int(check_int("nfe", nfe, low=1))  # type: ignore[arg-type]
+        super().__init__(policy, adapter, schedule.with_steps(nfe), nfe)
+        self.solver = solvers[solver]()
+
+    @property
+    def network_calls(self) -> int:
+        return self.nfe * self.solver.calls - (self.solver.calls - 1)
+
+
 class DDPMSampler(Sampler):
     """Ancestral DDPM sampling (diffusers' ``DDPMScheduler``, ``fixed_small`` variance) over
     ``nfe`` evenly spread timesteps; uses ``step_noise`` for the ``nfe - 1`` noisy steps.
@@ -527,6 +584,7 @@ __all__ = [
     "DDPMSampler",
     "DPMSolverSampler",
     "EDMSampler",
+    "FlowSampler",
     "Sampler",
     "check_kinds",
 ]

@@ -3,7 +3,8 @@
 * ``ddim`` (eta = 0) for discrete DDPM schedules;
 * ``dpmpp_2m`` (DPM-Solver++(2M): multistep, 2nd order, data prediction) for both kinds;
 * ``euler`` and ``heun`` (2nd order; Euler on the last step into sigma = 0, as EDM) for EDM
-  sigma schedules.
+  sigma schedules and flow-matching schedules (:class:`~policyprune.sampling.flow.FlowSchedule`:
+  the ODE ``dx/dsigma`` is the network's velocity, up to the convention's sign).
 
 ``clipped_eps`` (DDIM, DPM-Solver++): where the schedule clips x0, re-derive epsilon from the
 clipped x0 instead of keeping the network's (see
@@ -41,6 +42,7 @@ import torch
 from torch import Tensor
 
 from ..errors import InvalidType, InvalidValue
+from .flow import FlowSchedule
 from .schedules import DiscreteSchedule, EDMSchedule, Positions, Schedule
 
 #: ``denoise(x, n) -> raw teacher output`` shaped like ``x``.
@@ -102,8 +104,9 @@ expected a DiscreteSchedule, got EDMSchedule (kind 'sigma')
                 "schedule",
                 want,
                 type(schedule).__name__,
-                message=f"schedule: solver {self.name!r} steps a {' or '.join(self.kinds)} "
-                f"schedule, expected a {want}, got {type(schedule).__name__} "
+                message=f"schedule: solver {self.name!r} steps a "
+                f"{' or '.join(k + ' schedule' for k in self.kinds)}, expected a {want}, got "
+                f"{type(schedule).__name__} "
                 f"(kind {schedule.kind!r})",
             )
 
@@ -133,7 +136,7 @@ expected a DiscreteSchedule, got EDMSchedule (kind 'sigma')
         return f"{type(self).__name__}({extra})"
 
 
-_KIND_CLASS = {"discrete": "DiscreteSchedule", "sigma": "EDMSchedule"}
+_KIND_CLASS = {"discrete": "DiscreteSchedule", "sigma": "EDMSchedule", "flow": "FlowSchedule"}
 
 
 class DDIMSolver(ODESolver):
@@ -237,20 +240,32 @@ class DPMSolverPP2M(ODESolver):
         return self.solve(denoise, schedule, x, [n_from, n_to])
 
 
+def _flow_derivative(denoise: Denoiser, schedule: FlowSchedule, x: Tensor, n: Positions) -> Tensor:
+    return schedule.derivative(denoise(x, n))  # (B, ...) dx/dsigma of the teacher's velocity
+
+
 class EulerSolver(ODESolver):
-    """Euler on ``dx/dsigma = (x - D(x, sigma)) / sigma``.
+    """Euler on ``dx/dsigma = (x - D(x, sigma)) / sigma`` (EDM) or on the velocity (flow:
+    ``x_to = x + (sigma_to - sigma) dx/dsigma``, exact on straight paths).
 
     >>> s = EDMSchedule([1.0, 2.0])
     >>> EulerSolver().step(lambda x, n: torch.zeros_like(x), s, torch.ones(1), 2, 1).item()
     0.5
+    >>> from policyprune.sampling.flow import FlowSchedule
+    >>> f = FlowSchedule(2)  # velocity noise - x0 = 1 everywhere: x0 = x - sigma
+    >>> EulerSolver().step(lambda x, n: torch.ones_like(x), f, torch.ones(1), 2, 0).item()
+    0.0
     """
 
     name = "euler"
-    kinds = ("sigma",)
+    kinds = ("sigma", "flow")
 
     def step(
         self, denoise: Denoiser, schedule: Schedule, x: Tensor, n_from: Positions, n_to: Positions
     ) -> Tensor:
+        if isinstance(schedule, FlowSchedule):
+            ds = schedule.sigma(n_to, x) - schedule.sigma(n_from, x)
+            return x + ds * _flow_derivative(denoise, schedule, x, n_from)  # (B, ...)
         _expect(schedule, EDMSchedule, self.name)
         s, s_to = schedule.sigma(n_from, x), schedule.sigma(n_to, x)
         d = (x - schedule.to_x0(denoise(x, n_from), x, n_from)) / s  # (B, ...) dx/dsigma
@@ -260,18 +275,23 @@ class EulerSolver(ODESolver):
 class HeunSolver(ODESolver):
     """Heun (EDM's 2nd-order corrector); a step into sigma = 0 is an Euler step.
 
+    The same for flow schedules, on the velocity: the network is never evaluated at the clean
+    position (flow policies are trained on ``t`` away from the data end, pi0 on ``t >= 0.001``).
+
     >>> s = EDMSchedule([1.0, 2.0])
     >>> HeunSolver().step(lambda x, n: torch.zeros_like(x), s, torch.ones(1), 2, 1).item()
     0.5
     """
 
     name = "heun"
-    kinds = ("sigma",)
+    kinds = ("sigma", "flow")
     calls = 2
 
     def step(
         self, denoise: Denoiser, schedule: Schedule, x: Tensor, n_from: Positions, n_to: Positions
     ) -> Tensor:
+        if isinstance(schedule, FlowSchedule):
+            return self._flow_step(denoise, schedule, x, n_from, n_to)
         _expect(schedule, EDMSchedule, self.name)
         s, s_to = schedule.sigma(n_from, x), schedule.sigma(n_to, x)
         d = (x - schedule.to_x0(denoise(x, n_from), x, n_from)) / s  # (B, ...)
@@ -289,6 +309,23 @@ class HeunSolver(ODESolver):
         x_heun = x + (s_to - s) * (d + d2) / 2  # (B, ...)
         return torch.where(s_to > 0, x_heun, x_euler)  # (B, ...)
 
+    @staticmethod
+    def _flow_step(
+        denoise: Denoiser, schedule: FlowSchedule, x: Tensor, n_from: Positions, n_to: Positions
+    ) -> Tensor:
+        s, s_to = schedule.sigma(n_from, x), schedule.sigma(n_to, x)
+        d = _flow_derivative(denoise, schedule, x, n_from)  # (B, ...)
+        x_euler = x + (s_to - s) * d  # (B, ...)
+        if isinstance(n_to, int):
+            if n_to == 0:
+                return x_euler
+            d2 = _flow_derivative(denoise, schedule, x_euler, n_to)
+            return x + (s_to - s) * (d + d2) / 2  # (B, ...)
+        # per-sample positions, as the EDM branch: the denoiser sees positions >= 1 only
+        d2 = _flow_derivative(denoise, schedule, x_euler, n_to.clamp(min=1))
+        x_heun = x + (s_to - s) * (d + d2) / 2  # (B, ...)
+        return torch.where(s_to > 0, x_heun, x_euler)  # (B, ...)
+
 
 #: The ODE solvers by name: the one list of solver names (configs and samplers read it).
 SOLVERS: dict[str, type[ODESolver]] = {
@@ -297,11 +334,14 @@ SOLVERS: dict[str, type[ODESolver]] = {
 
 
 def default_solver(schedule: Schedule) -> str:
-    """``"ddim"`` for discrete schedules, ``"heun"`` for EDM sigma schedules.
+    """``"ddim"`` for discrete schedules, ``"heun"`` for EDM sigma schedules, ``"euler"`` for
+    flow schedules (the 10-step Euler sampler flow policies are trained for and sampled with).
 
-    >>> default_solver(EDMSchedule([1.0]))
-    'heun'
+    >>> default_solver(EDMSchedule([1.0])), default_solver(FlowSchedule(10))
+    ('heun', 'euler')
     """
+    if schedule.kind == "flow":
+        return "euler"
     return "ddim" if schedule.kind == "discrete" else "heun"
 
 
