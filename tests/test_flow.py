@@ -155,6 +155,19 @@ def test_shift_matches_sd3_formula_and_time_scale_feeds_the_network():
     assert [d.t_value(n) for n in (0, 3, 10)] == pytest.approx([1000.0, 700.0, 0.0])
 
 
+def test_settings_round_trip_for_self_describing_saves():
+    from policyprune.prune.storage import schedule_from_dict, schedule_to_dict
+
+    s = FlowSchedule(12, "data_at_1", 1000.0, shift=2.5)
+    back = schedule_from_dict(schedule_to_dict(s))
+    assert type(back) is FlowSchedule and back.to_dict() == s.to_dict()
+    assert torch.equal(back.sigmas, s.sigmas)
+    with pytest.raises(InvalidValue, match="schedule: expected FlowSchedule settings with keys"):
+        FlowSchedule.from_dict({"type": "FlowSchedule", "num_steps": 10})
+    with pytest.raises(InvalidValue, match="^shift: expected"):
+        FlowSchedule.from_dict({**s.to_dict(), "shift": 0.0})
+
+
 def test_both_conventions_agree_after_the_variable_change():
     a, b = FlowSchedule(10), FlowSchedule(10, time_convention="data_at_1")
     x0, e = _data(2)

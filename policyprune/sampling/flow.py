@@ -31,11 +31,14 @@ Example:
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 import torch
 from torch import Tensor
 
 from ..errors import check_choice, check_int, check_real
-from .schedules import Positions, Schedule
+from .schedules import Positions, Schedule, _check_dict
 
 #: The accepted ``time_convention`` values (see the module docstring).
 TIME_CONVENTIONS = ("noise_at_1", "data_at_1")
@@ -219,6 +222,27 @@ class FlowSchedule(Schedule):
     def boundary_time(self, n: Positions, dtype: torch.dtype = torch.float64) -> Tensor:
         n = torch.as_tensor(n).long()
         return self.sigmas.to(device=n.device, dtype=dtype)[n]
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready settings; :meth:`from_dict` reads them back.
+
+        >>> s = FlowSchedule(10, "data_at_1", 1000.0, shift=3.0)
+        >>> torch.equal(FlowSchedule.from_dict(s.to_dict()).sigmas, s.sigmas)
+        True
+        """
+        return {
+            "type": "FlowSchedule",
+            "num_steps": self.num_steps,
+            "time_convention": self.time_convention,
+            "time_scale": self.time_scale,
+            "shift": self.shift,
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> FlowSchedule:
+        """The schedule of :meth:`to_dict` settings (checked as the constructor checks)."""
+        _check_dict(data, "FlowSchedule", ("num_steps", "time_convention", "time_scale", "shift"))
+        return cls(data["num_steps"], data["time_convention"], data["time_scale"], data["shift"])
 
     def __repr__(self) -> str:
         return (
