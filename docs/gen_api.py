@@ -16,9 +16,10 @@ SECTIONS: dict[str, list[str]] = {
     "policyprune": [
         "get_adapter", "register_adapter", "available_adapters", "score_blocks", "PruneConfig",
         "insert_gates", "remove_gates", "GateSet", "finalize", "PruneResult", "selection_result",
-        "apply_prune", "save_pruned", "load_pruned", "prune_and_finetune", "ConsistencyDistiller",
-        "DistillConfig", "DistributionMatchingDistiller", "DistributionMatchingConfig", "fit",
-        "GenericAdapter", "with_example_inputs", "load_diffusion_policy", "export", "analyze",
+        "apply_prune", "save_pruned", "load_pruned", "read_prune_meta", "prune_and_finetune",
+        "ConsistencyDistiller", "DistillConfig", "DistributionMatchingDistiller",
+        "DistributionMatchingConfig", "fit", "GenericAdapter", "with_example_inputs",
+        "load_diffusion_policy", "export", "analyze",
     ],
     "policyprune.adapter": ["Adapter", "Block", "BlockGroup", "DenoiserInputs"],
     "policyprune.prune.scheme": ["plan_scheme", "parse_runs", "keep_masks", "NMRun"],
