@@ -269,14 +269,15 @@ def test_export_says_when_it_falls_back_to_the_default_schedule(tmp_path, capsys
     assert fake_export.sampler.schedule.num_steps == 100
 
 
-def test_analyze_a_self_describing_directory_needs_no_factory(tmp_path, capsys):
+def test_the_cli_builds_a_self_describing_directory_without_a_factory(tmp_path):
+    from policyprune.cli import resolve_spec
+
     model, result = pruned("mdtv")
     out = pp.save_pruned(model, result, tmp_path / "p")
-    path = tmp_path / "a.json"
-    fast = "--backend torch --nfe 2 --repeats 2 --warmup 0 --budget 0.2 --quiet".split()
-    assert main(["analyze", str(out), "--json", str(path), *fast]) == 0, capsys.readouterr()
-    doc = json.loads(path.read_text())
-    assert doc["params_total"] == sum(p.numel() for p in model.parameters())
+    spec = resolve_spec(str(out), None, batch=1)  # what analyze / export DIR measure
+    assert spec.adapter.name == "mdtv" and any("kept" in n for n in spec.notes)
+    for (k, v), (k2, v2) in zip(spec.policy.state_dict().items(), model.state_dict().items()):
+        assert k == k2 and torch.equal(v, v2)
 
 
 @pytest.mark.slow
@@ -314,6 +315,7 @@ def test_the_save_time_check_leaves_the_random_stream_alone(tmp_path):
     assert torch.equal(after, torch.rand(3))
 
 
+@pytest.mark.slow  # the meta device's first use in a process imports torch._dynamo (~2 s)
 def test_large_models_are_checked_on_the_meta_device(tmp_path, monkeypatch):
     from policyprune.prune import storage
 
@@ -325,3 +327,24 @@ def test_large_models_are_checked_on_the_meta_device(tmp_path, monkeypatch):
     with pytest.warns(UserWarning, match=r"does not rebuild this model \(inner_model\."):
         out = pp.save_pruned(model, result, tmp_path / "q")
     assert pp.read_prune_meta(out).model is None
+
+
+def test_a_diffusion_policy_checkpoint_becomes_a_self_describing_directory(tmp_path):
+    pytest.importorskip("dill")
+    from test_dp_checkpoint import write_checkpoint
+
+    from policyprune.adapters.dpt import load_checkpoint
+
+    write_checkpoint(tmp_path / "latest.ckpt")
+    ckpt = load_checkpoint(tmp_path / "latest.ckpt")
+    model = ckpt.denoiser.eval()
+    result = pp.selection_result(model, "1:2", method="svd")
+    pp.apply_prune(model, result)
+    out = pp.save_pruned(model, result, tmp_path / "student", schedule=ckpt.schedule)
+    loaded, _ = pp.load_pruned(out)
+    assert torch.equal(outputs(loaded, model), outputs(model, model))
+    meta = pp.read_prune_meta(out)
+    saved = meta.model["kwargs"]
+    assert {k: saved[k] for k in ckpt.model_kwargs} == ckpt.model_kwargs  # the config's kwargs
+    assert repr(meta.schedule) == repr(ckpt.schedule)
+    assert torch.equal(meta.schedule.alphas_cumprod, ckpt.schedule.alphas_cumprod)
