@@ -348,3 +348,22 @@ def test_a_diffusion_policy_checkpoint_becomes_a_self_describing_directory(tmp_p
     assert {k: saved[k] for k in ckpt.model_kwargs} == ckpt.model_kwargs  # the config's kwargs
     assert repr(meta.schedule) == repr(ckpt.schedule)
     assert torch.equal(meta.schedule.alphas_cumprod, ckpt.schedule.alphas_cumprod)
+
+
+def test_a_schedule_must_save_as_its_own_class():
+    from policyprune.prune.storage import schedule_from_dict, schedule_to_dict
+    from policyprune.sampling.schedules import Schedule
+
+    class Mine(DiscreteSchedule):  # inherits to_dict, which names DiscreteSchedule
+        pass
+
+    with pytest.raises(InvalidValue, match="rebuilds its own class"):
+        schedule_to_dict(Mine(DiscreteSchedule.make(10).alphas_cumprod))
+
+    class Bare(Schedule):
+        kind = "discrete"
+
+    with pytest.raises(InvalidValue, match=r"to_dict\(\) / from_dict\(\) \(one of .*EDMSchedule"):
+        schedule_to_dict(Bare())
+    with pytest.raises(InvalidValue, match="'Cosine'"):
+        schedule_from_dict({"type": "Cosine"})

@@ -210,6 +210,7 @@ def _describe(
     """prune.json's version-3 block: ``{"model", "schedule", "sampler"}``, each checked."""
     spec = adapter.model_spec(model, dict(result.original_depth))
     if spec is not None:
+        check_type(f"adapter {adapter.name!r} model_spec", spec, dict, "a dict or None")
         try:
             _canonical({"model": spec})
         except (TypeError, ValueError) as err:
@@ -278,13 +279,23 @@ def schedule_to_dict(schedule: Schedule) -> dict[str, Any]:
     check_type("schedule", schedule, Schedule, "a Schedule (or None)")
     to_dict = getattr(schedule, "to_dict", None)
     if not callable(to_dict):
+        classes = _schedule_classes().items()
+        savable = sorted(k for k, c in classes if callable(getattr(c, "to_dict", None)))
+        expected = f"a schedule with to_dict() / from_dict() (one of {savable})"
+        raise InvalidValue("schedule", expected, type(schedule).__name__)
+    data = to_dict()
+    try:
+        _canonical(data)
+    except (TypeError, ValueError) as err:
+        raise InvalidType("schedule.to_dict()", "JSON values", str(err)) from None
+    # fails here, at save, rather than at the next load; a subclass must name its own class
+    back = schedule_from_dict(data)
+    if type(back) is not type(schedule):
         raise InvalidValue(
             "schedule",
-            "a schedule with to_dict() / from_dict() (DiscreteSchedule, EDMSchedule)",
-            type(schedule).__name__,
+            f"a schedule whose to_dict() rebuilds its own class ({type(schedule).__name__})",
+            f"settings that rebuild a {type(back).__name__}",
         )
-    data = to_dict()
-    schedule_from_dict(data)  # fails here, at save, rather than at the next load
     return data
 
 
