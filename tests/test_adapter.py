@@ -229,7 +229,10 @@ def test_adapter_contract_has_a_documented_default_for_everything_generic_code_c
     with pytest.raises(NotImplementedError, match="example_inputs="):
         base.example_inputs(m)
     documented = Adapter.__doc__
-    for method in ("pruning_unit", "presets", "active_parameters", "denoiser_module"):
+    for method in (
+        "pruning_unit", "presets", "active_parameters", "denoiser_module", "model_spec",
+        "build_model",
+    ):
         assert callable(getattr(Adapter, method)) and f"``{method}``" in documented
 
 
