@@ -561,8 +561,8 @@ def load_pruned(
 
     ``unpruned``, when given, is an unpruned model of the saved architecture: it is cut in
     place and loaded strictly from ``model.safetensors``. Without it the adapter named in
-    ``prune.json`` builds the model from the saved description (in the saved weights' dtype);
-    a directory without one (a generic model, or saved before format version 3) is an
+    ``prune.json`` builds the model from the saved description (in the saved weights' dtype,
+    in training mode as any new module: ``.eval()`` it before sampling); a directory without one (a generic model, or saved before format version 3) is an
     :class:`~policyprune.errors.InvalidValue` saying to pass the model. Checked first (nothing
     is cut when they fail): both files readable, the weights' digest equals the one in
     ``prune.json`` (version 2 and later), ``kept`` and the model / schedule / sampler block
