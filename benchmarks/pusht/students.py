@@ -281,13 +281,23 @@ class Students:
         curve_every: int,
         seed: int = 0,
         command: str = "",
+        longer: tuple[str, int, float] | None = None,
     ) -> Path:
-        """Distil (or resume) one student; returns its folder (``model/`` + ``student.json``)."""
+        """Distil (or resume) one student; returns its folder (``model/`` + ``student.json``).
+
+        ``longer``: ``(loss, steps, lr)`` of :meth:`longer_stage1` to distil from instead of the
+        plain stage 1 (the folder name then says so, e.g. ``4-8-learned+ddpm6000-cd-ode``)."""
         cand = RECIPES[recipe]
-        out_dir = self.run / "students" / student_name(scheme, selection, recipe, seed)
+        sel = selection if longer is None else f"{selection}+{longer[0]}{longer[1]}"
+        out_dir = self.run / "students" / student_name(scheme, sel, recipe, seed)
         if (out_dir / "student.json").is_file():
             return out_dir
-        stage, result, stage_meta = self.stage1(scheme, selection, seed)
+        if longer is None:
+            stage, result, stage_meta = self.stage1(scheme, selection, seed)
+        else:
+            stage, result, stage_meta = self.longer_stage1(
+                scheme, selection, seed, *longer, curve_every=2000
+            )
         curve_path = out_dir / "curve.json"
         curve: dict[str, Any] = (
             json.loads(curve_path.read_text())
@@ -503,14 +513,15 @@ def main(argv: list[str] | None = None) -> None:
         )
         print(f"[{_now()}] {cmd}", flush=True)
         if a.stage1_loss:
-            runner.longer_stage1(
-                a.scheme, a.selection, a.seed, a.stage1_loss, a.stage1_steps, a.stage1_lr, 2000
-            )
+            longer = (a.stage1_loss, a.stage1_steps, a.stage1_lr)
+            runner.longer_stage1(a.scheme, a.selection, a.seed, *longer, curve_every=2000)
+        else:
+            longer = None
         if a.references:
             print(runner.references(), flush=True)
         for name in a.recipes:
             out = runner.run_student(
-                a.scheme, a.selection, name, a.steps, a.curve_every, a.seed, cmd
+                a.scheme, a.selection, name, a.steps, a.curve_every, a.seed, cmd, longer
             )
             print(f"[{_now()}] {out}", flush=True)
     if a.report:
