@@ -430,6 +430,26 @@ def report(run: Path, out: Path) -> None:
         "",
         "References on the same states: "
         + ", ".join(f"{k} {v['score']:.3f}" for k, v in refs.items()),
+    ]
+    lines += [
+        "",
+        "Stage 1 fine-tuned longer (EMA model, teacher's DDPM-100 sampler, same states):",
+        "",
+        "| stage | loss | lr | DDPM-100 score by extra step (core-minutes) |",
+        "|---|---|---:|---|",
+    ]
+    for name, st in sorted(stages.items()):
+        extra = st.get("extra_finetune")
+        if extra:
+            lines.append(
+                f"| {name} | {extra['loss']} | {extra['lr']:g} | "
+                + ", ".join(
+                    f"{p['step']}: {p['ddpm100']['score']:.3f} ({p['cpu_minutes']:.0f})"
+                    for p in extra["curve"]
+                )
+                + " |"
+            )
+    lines += [
         "",
         "| student | steps | cpu-min | score by NFE (last point) | best point |",
         "|---|---:|---:|---|---|",
