@@ -114,6 +114,13 @@ RECIPES: dict[str, Recipe] = {
 }
 
 
+#: re-noise positions tried per NFE by ``--choose-sampling`` (the first: the default spread)
+SAMPLING_CANDIDATES: dict[int, list[list[int]]] = {
+    4: [[100, 80, 50, 30], [100, 70, 40, 10], [100, 60, 30, 10], [100, 50, 20, 5]],
+    2: [[100, 50], [100, 30], [100, 20], [100, 10]],
+}
+
+
 def train_side_states(n: int, data_path: Path = DEFAULT_DATA) -> np.ndarray:
     """The first env state (the ``reset_to_state`` 5-vector) of the first ``n`` training
     episodes of the teacher's split: states the recipe choice may look at.
@@ -250,6 +257,65 @@ class Students:
         finally:
             torch.set_rng_state(rng)
         return {"score": ev["mean_score"], "success": ev["success_rate"]}
+
+    def choose_sampling(
+        self,
+        out_dir: Path,
+        candidates: dict[int, list[list[int]]],
+        seeds: tuple[int, ...] = (0, 1),
+    ) -> dict[str, Any]:
+        """Pick a consistency student's re-noise positions per NFE on the curve states (training
+        side, ``seeds``), write them into its ``student.json`` (``sampling``, read by
+        ``table2.student_sampler``) and return that block. Idempotent: a chosen block is kept."""
+        from .table2 import student_sampler
+
+        info = json.loads((out_dir / "student.json").read_text())
+        if info.get("sampling") or info["kind"] != "cd":
+            return info.get("sampling") or {}
+        model, _ = pp.load_pruned(self.mcfg.build(), out_dir / "model")
+        model.eval()
+        tried: dict[str, list[dict[str, Any]]] = {}
+        chosen: dict[str, list[int]] = {}
+        for nfe, options in candidates.items():
+            rows = []
+            for positions in options:
+                probe = {**info, "sampling": {"positions": {str(nfe): positions}}}
+                sampler = student_sampler(model, self.mcfg, probe, nfe)
+                rng = torch.get_rng_state()
+                try:
+                    ev = evaluate(
+                        lambda s, smp=sampler: ChunkPolicy(
+                            smp,
+                            self.normalizer,
+                            self.mcfg.n_obs_steps,
+                            self.mcfg.n_action_steps,
+                            s,
+                        ),
+                        self.states,
+                        seeds,
+                        progress=False,
+                        n_obs_steps=self.mcfg.n_obs_steps,
+                        n_action_steps=self.mcfg.n_action_steps,
+                    )
+                finally:
+                    torch.set_rng_state(rng)
+                rows.append({"positions": positions, "score": ev["mean_score"]})
+                print(
+                    f"[{_now()}] {out_dir.name} NFE {nfe} {positions}: {ev['mean_score']:.3f}",
+                    flush=True,
+                )
+            tried[str(nfe)] = rows
+            chosen[str(nfe)] = max(rows, key=lambda r: r["score"])["positions"]
+        sampling = {
+            "positions": chosen,
+            "noise_scale": 1.0,
+            "chosen_on": f"{len(self.states)} training-side states x seeds {list(seeds)}",
+            "candidates": tried,
+        }
+        info["sampling"] = sampling
+        info["nfes"] = sorted({*info["nfes"], *candidates}, reverse=True)
+        write_json(out_dir / "student.json", info)
+        return sampling
 
     def references(self) -> dict[str, Any]:
         """The teacher's DDPM-100 / DDIM-10 and each undistilled stage 1 on the curve states
@@ -522,6 +588,11 @@ def main(argv: list[str] | None = None) -> None:
     )
     p.add_argument("--stage1-steps", type=int, default=6000)
     p.add_argument("--stage1-lr", type=float, default=3e-4)
+    p.add_argument(
+        "--choose-sampling",
+        action="store_true",
+        help="pick each finished consistency student's re-noise positions (NFE 4, 2)",
+    )
     p.add_argument("--report", action="store_true")
     p.add_argument("--out", type=Path, default=RESULTS)
     a = p.parse_args(argv)
@@ -544,6 +615,8 @@ def main(argv: list[str] | None = None) -> None:
                 a.scheme, a.selection, name, a.steps, a.curve_every, a.seed, cmd, longer
             )
             print(f"[{_now()}] {out}", flush=True)
+            if a.choose_sampling:
+                runner.choose_sampling(out, SAMPLING_CANDIDATES)
     if a.report:
         report(a.run, a.out)
 
