@@ -116,7 +116,14 @@ RECIPES: dict[str, Recipe] = {
 
 #: re-noise positions tried per NFE by ``--choose-sampling`` (the first: the default spread)
 SAMPLING_CANDIDATES: dict[int, list[list[int]]] = {
-    4: [[100, 80, 50, 30], [100, 70, 40, 10], [100, 60, 30, 10], [100, 50, 20, 5]],
+    4: [
+        [100, 80, 50, 30],
+        [100, 70, 40, 10],
+        [100, 60, 30, 10],
+        [100, 50, 20, 5],
+        [100, 40, 15, 3],
+        [100, 30, 10, 2],
+    ],
     2: [[100, 50], [100, 30], [100, 20], [100, 10]],
 }
 
@@ -262,7 +269,7 @@ class Students:
         self,
         out_dir: Path,
         candidates: dict[int, list[list[int]]],
-        seeds: tuple[int, ...] = (0, 1),
+        seeds: tuple[int, ...] = (0, 1, 2),
     ) -> dict[str, Any]:
         """Pick a consistency student's re-noise positions per NFE on the curve states (training
         side, ``seeds``), write them into its ``student.json`` (``sampling``, read by
