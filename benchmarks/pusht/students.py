@@ -540,6 +540,32 @@ def report(run: Path, out: Path) -> None:
             + ", ".join(f"{k} {best[k]['score']:.3f}" for k in nfes)
             + " |"
         )
+    chosen = {}
+    for p in sorted(run.glob("students/*/student.json")):
+        sampling = json.loads(p.read_text()).get("sampling")
+        if sampling:
+            chosen[p.parent.name] = sampling
+    if chosen:
+        lines += [
+            "",
+            "Re-noise positions per NFE (`--choose-sampling`; curve states x 3 seeds; chosen: "
+            "bold):",
+            "",
+            "| student | NFE | positions: score |",
+            "|---|---:|---|",
+        ]
+        for name, sampling in chosen.items():
+            for nfe, rows in sampling["candidates"].items():
+                best = sampling["positions"][nfe]
+                cells = [
+                    (
+                        f"**{r['positions']}: {r['score']:.3f}**"
+                        if r["positions"] == best
+                        else f"{r['positions']}: {r['score']:.3f}"
+                    )
+                    for r in rows
+                ]
+                lines.append(f"| {name} | {nfe} | " + ", ".join(cells) + " |")
     (out / "pilot.md").write_text("\n".join(lines) + "\n")
     try:
         import matplotlib

@@ -613,7 +613,7 @@ def main(argv: list[str] | None = None) -> None:
         "--results",
         type=Path,
         default=None,
-        help="where the table goes (default benchmarks/pusht/results; smoke: <run>)",
+        help="where the table goes (default benchmarks/pusht/results/sweep; smoke: <run>)",
     )
     p.add_argument("--data", type=Path, default=DEFAULT_DATA)
     p.add_argument("--eval-states-file", type=Path, default=None)
@@ -632,7 +632,7 @@ def main(argv: list[str] | None = None) -> None:
             p.error(f"--latency-graph-nfe: expected an int >= 1, got {a.latency_graph_nfe}")
         cfg = dataclasses.replace(cfg, latency_max_graph_nfe=a.latency_graph_nfe)
     run_dir = a.run or HERE / "runs" / ("smoke" if a.smoke else "full")
-    results = a.results or (run_dir / "results" if a.smoke else HERE / "results")
+    results = a.results or (run_dir / "results" if a.smoke else HERE / "results" / "sweep")
     check_same_config(run_dir, cfg)
     sweep = Sweep(run_dir, cfg, a.data, a.eval_states_file)
     write_json(run_dir / "sweep_config.json", cfg.to_dict())
