@@ -65,6 +65,25 @@ def check_example_inputs(inputs: Any, field: str = "example_inputs") -> Denoiser
     return inputs
 
 
+def resize_batch(
+    x: Tensor, batch: int, axis: int = 0, generator: torch.Generator | None = None
+) -> Tensor:
+    """``x`` with ``batch`` entries along ``axis``: fresh ``randn`` for float tensors, the
+    first entry repeated for the rest (token ids, masks), so values stay valid.
+
+    >>> resize_batch(torch.tensor([[7, 8]]), 3).tolist()
+    [[7, 8], [7, 8], [7, 8]]
+    """
+    shape = list(x.shape)
+    shape[axis] = batch
+    if x.is_floating_point():
+        gdev = generator.device if generator is not None else x.device
+        out = torch.randn(shape, generator=generator, device=gdev, dtype=x.dtype)
+        return out.to(x.device)
+    first = x.narrow(axis, 0, 1)
+    return first.expand(*shape).contiguous()
+
+
 def resize_inputs(
     inputs: DenoiserInputs, batch: int, generator: torch.Generator | None = None
 ) -> DenoiserInputs:
@@ -77,7 +96,6 @@ def resize_inputs(
     >>> tuple(big.sample.shape), big.t.tolist(), big.cond["ids"].tolist()
     ((4, 8, 2), [7, 7, 7, 7], [[3], [3], [3], [3]])
     """
-    from .deploy.wrap import resize_batch
 
     if batch < 1:
         raise InvalidValue("batch", "an int >= 1", repr(batch))
@@ -150,6 +168,7 @@ def with_example_inputs(adapter: Adapter, inputs: DenoiserInputs) -> Adapter:
 __all__ = [
     "EXAMPLE_INPUTS_HINT",
     "check_example_inputs",
+    "resize_batch",
     "resize_inputs",
     "with_example_inputs",
 ]

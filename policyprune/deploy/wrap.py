@@ -31,6 +31,7 @@ import torch
 from torch import Tensor, nn
 
 from ..adapter import Adapter, Conditioning
+from ..inputs import resize_batch  # re-exported: deploy.wrap.resize_batch is public
 
 _NAME_RE = re.compile(r"[^0-9A-Za-z_]")
 RESERVED = ("noise", "step_noise", "sample", "t", "action")
@@ -68,25 +69,6 @@ def _unique_names(keys: Sequence[str], taken: Sequence[str]) -> tuple[str, ...]:
             f"the reserved names {list(taken)}; rename those conditioning entries"
         )
     return names
-
-
-def resize_batch(
-    x: Tensor, batch: int, axis: int = 0, generator: torch.Generator | None = None
-) -> Tensor:
-    """``x`` with ``batch`` entries along ``axis``: fresh ``randn`` for float tensors, the
-    first entry repeated for the rest (token ids, masks), so values stay valid.
-
-    >>> resize_batch(torch.tensor([[7, 8]]), 3).tolist()
-    [[7, 8], [7, 8], [7, 8]]
-    """
-    shape = list(x.shape)
-    shape[axis] = batch
-    if x.is_floating_point():
-        gdev = generator.device if generator is not None else x.device
-        out = torch.randn(shape, generator=generator, device=gdev, dtype=x.dtype)
-        return out.to(x.device)
-    first = x.narrow(axis, 0, 1)
-    return first.expand(*shape).contiguous()
 
 
 class GraphModule(nn.Module):
