@@ -18,6 +18,23 @@ ROOT = Path(__file__).resolve().parents[1]
 UPSTREAM = ROOT / "tests" / "fixtures" / "upstream"
 # Push-T demonstrations and evaluation states, shared with the benchmark (see its README).
 PUSHT_DATA = ROOT / "benchmarks" / "pusht" / "data"
+
+
+def toy_gmm():
+    """``benchmarks/toy/gmm.py`` (not a package) loaded once under one module name, so the toy
+    tests share its classes and cached teacher."""
+    import importlib.util
+    import sys
+
+    name = "policyprune_toy_gmm"
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks/toy/gmm.py")
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+    return sys.modules[name]
+
+
 PUSHT_LOWDIM = PUSHT_DATA / "pusht_expert_train.zarr"
 PUSHT_IMAGE = PUSHT_DATA / "pusht_expert_train_img.zarr"
 PUSHT_EVAL_STATES = PUSHT_DATA / "pusht_eval_states.json"

@@ -14,14 +14,13 @@ is measured by benchmarks/toy/cd_options.py, not asserted here.
 from __future__ import annotations
 
 import copy
-import importlib.util
 import math
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 
+from conftest import toy_gmm
 from policyprune.distill import ConsistencyDistiller, DistillConfig
 from policyprune.distill.consistency import interval_distribution, noise_levels
 from policyprune.sampling.schedules import EDMSchedule
@@ -31,19 +30,9 @@ ROOT = Path(__file__).resolve().parents[1]
 F64 = torch.float64
 
 
-def _gmm():
-    name = "policyprune_toy_gmm"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks/toy/gmm.py")
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[name]
-
-
 @pytest.fixture(scope="module")
 def toy():
-    gmm = _gmm()
+    gmm = toy_gmm()
     return gmm, gmm.load_teacher(), gmm.schedule(), gmm.GMMAdapter()
 
 

@@ -17,13 +17,12 @@ c = 0.1, 0.5, 0.9 (mode-A weight 0.22, 0.5, 0.78), 4000 samples each:
 from __future__ import annotations
 
 import copy
-import importlib.util
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 
+from conftest import toy_gmm
 from policyprune.distill import ConsistencyDistiller, DistillConfig
 from policyprune.sampling import DDIMSampler
 
@@ -33,19 +32,9 @@ N = 4000
 STEPS = 1500
 
 
-def _gmm():
-    name = "policyprune_toy_gmm"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks/toy/gmm.py")
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[name]
-
-
 @pytest.fixture(scope="module")
 def results():
-    gmm = _gmm()
+    gmm = toy_gmm()
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # deterministic reductions, and fair to a shared machine
     try:

@@ -9,14 +9,13 @@ validation, EDM teachers. One slow convergence test on the toy GMM with its chec
 from __future__ import annotations
 
 import copy
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 
+from conftest import toy_gmm
 from policyprune.distill import DistillConfig
 from policyprune.distill.distribution_matching import (
     DistributionMatchingConfig,
@@ -30,17 +29,7 @@ from policyprune.sampling.schedules import EDMSchedule, Schedule
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _gmm():
-    name = "policyprune_toy_gmm"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks/toy/gmm.py")
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[name]
-
-
-gmm = _gmm()
+gmm = toy_gmm()
 
 
 class SigmaGMMAdapter(gmm.GMMAdapter):

@@ -4,14 +4,13 @@ distillation with the velocity boundary, ONNX export, and a toy convergence test
 from __future__ import annotations
 
 import copy
-import importlib.util
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 from torch import nn
 
+from conftest import toy_gmm
 from policyprune.adapter import Adapter, DenoiserInputs
 from policyprune.distill import ConsistencyDistiller, DistillConfig
 from policyprune.distill.consistency import interval_distribution
@@ -29,16 +28,6 @@ from policyprune.sampling.solvers import EulerSolver, HeunSolver, default_solver
 
 ROOT = Path(__file__).resolve().parents[1]
 F64 = torch.float64
-
-
-def _gmm():
-    name = "policyprune_toy_gmm"  # the name tests/test_distill_toy.py loads it under
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks/toy/gmm.py")
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[name]
 
 
 class FlowAdapter(Adapter):
@@ -360,7 +349,7 @@ def test_registry_builds_flow_samplers():
 def test_flow_sampler_export_parity(tmp_path):
     from policyprune.deploy import export
 
-    gmm = _gmm()
+    gmm = toy_gmm()
     torch.manual_seed(0)
     net = gmm.GMMDenoiser(16, 2).eval()
     s = FlowSchedule(10, time_scale=1000.0, shift=2.0)
@@ -375,7 +364,7 @@ def test_flow_teacher_sampler_export_parity(tmp_path):
     from policyprune.deploy import export
 
     torch.manual_seed(1)
-    net = _gmm().GMMDenoiser(16, 2).eval()
+    net = toy_gmm().GMMDenoiser(16, 2).eval()
     s = FlowSchedule(10, time_convention="data_at_1", time_scale=1000.0)
     result = export(
         FlowSampler(net, FlowAdapter(), s, 3, solver="heun"),
@@ -414,7 +403,7 @@ def _train_flow_teacher(gmm, schedule, steps=1000, batch=256, seed=0):
 def toy_run(seed: int = 0, steps: int = 500) -> dict[str, float]:
     """Train a flow teacher, distil it, and return each sampler's mean sliced Wasserstein to the
     teacher's 10-step Euler samples (one thread)."""
-    gmm = _gmm()
+    gmm = toy_gmm()
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # deterministic reductions, and fair to a shared machine
     try:

@@ -312,6 +312,19 @@ def _check_positions(positions: Sequence[int], schedule: Schedule) -> list[int]:
     return [int(n) for n in out]
 
 
+def _euler_or_heun(solver: str) -> type[ODESolver]:
+    """The EDM / flow samplers' solver class by name (``InvalidValue`` otherwise)."""
+    solvers: dict[str, type[ODESolver]] = {"euler": EulerSolver, "heun": HeunSolver}
+    if solver not in solvers:
+        raise InvalidValue("solver", f"one of {sorted(solvers)}", repr(solver))
+    return solvers[solver]
+
+
+def _calls(nfe: int, solver: ODESolver) -> int:
+    """Network calls of ``nfe`` steps: Heun's last step is an Euler step (one call)."""
+    return nfe * solver.calls - (solver.calls - 1)
+
+
 class _ODESampler(Sampler):
     """Shared loop of the deterministic teacher samplers."""
 
@@ -475,15 +488,13 @@ class EDMSampler(_ODESampler):
     ) -> None:
         if not isinstance(schedule, EDMSchedule):
             raise TypeError(f"schedule: expected an EDMSchedule, got {type(schedule).__name__}")
-        solvers = {"euler": EulerSolver, "heun": HeunSolver}
-        if solver not in solvers:
-            raise ValueError(f"solver: expected one of {sorted(solvers)}, got {solver!r}")
+        cls = _euler_or_heun(solver)
         super().__init__(policy, adapter, schedule, nfe)
-        self.solver = solvers[solver]()
+        self.solver = cls()
 
     @property
     def network_calls(self) -> int:
-        return self.nfe * self.solver.calls - (self.solver.calls - 1)
+        return _calls(self.nfe, self.solver)
 
 
 class FlowSampler(_ODESampler):
@@ -516,16 +527,14 @@ class FlowSampler(_ODESampler):
     ) -> None:
         if not isinstance(schedule, FlowSchedule):
             raise InvalidType("schedule", "a FlowSchedule", type(schedule).__name__)
-        solvers = {"euler": EulerSolver, "heun": HeunSolver}
-        if solver not in solvers:
-            raise InvalidValue("solver", f"one of {sorted(solvers)}", repr(solver))
+        cls = _euler_or_heun(solver)
         nfe = int(check_int("nfe", nfe, low=1))  # type: ignore[arg-type]
         super().__init__(policy, adapter, schedule.with_steps(nfe), nfe)
-        self.solver = solvers[solver]()
+        self.solver = cls()
 
     @property
     def network_calls(self) -> int:
-        return self.nfe * self.solver.calls - (self.solver.calls - 1)
+        return _calls(self.nfe, self.solver)
 
 
 class DDPMSampler(Sampler):
