@@ -41,6 +41,10 @@ from typing import Any
 
 from .errors import ValidationError, WriteFailed
 
+#: ``--sampler`` choices: the kinds of ``policyprune.sampling.registry.SAMPLERS`` (spelled out
+#: so that building the parser imports no torch; a test keeps the two equal)
+SAMPLER_KINDS = ("ddpm", "ddim", "dpmpp_2m", "edm", "consistency", "flow")
+
 DEFAULT_MODEL = "dp-t"
 EXIT_USAGE = 2
 EXIT_FAILURE = 1
@@ -410,7 +414,7 @@ def _model_args(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--sampler",
-        choices=("ddpm", "ddim", "edm", "consistency"),
+        choices=SAMPLER_KINDS,
         help="sampler (default: the preset's teacher; consistency when --nfe is given)",
     )
     p.add_argument("--nfe", type=_positive_int, help="network evaluations per action chunk")

@@ -233,3 +233,10 @@ def test_list_models_and_nfe_without_compare(capsys):
 def test_help_lists_subcommands(capsys):
     assert main([]) == 2
     assert "analyze" in capsys.readouterr().out
+
+
+def test_sampler_choices_are_the_registry_kinds():
+    from policyprune.cli import SAMPLER_KINDS
+    from policyprune.sampling.registry import SAMPLERS
+
+    assert SAMPLER_KINDS == SAMPLERS
