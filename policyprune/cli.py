@@ -522,6 +522,10 @@ def run_analyze(args: argparse.Namespace) -> int:
     err = Console(stderr=True)
     progress = (lambda msg: None) if args.quiet else (lambda msg: err.print(f"[dim]{msg}[/dim]"))
     spec = resolve_spec(args.model, args.factory, args.batch)
+    meta = saved_meta(str(args.model)) if is_saved_dir(args.model) else None
+    if meta is not None and (meta.schedule is not None or meta.sampler is not None):
+        # what the directory describes is what is measured; --sampler / --nfe are what-ifs on it
+        spec = _saved_sampler(spec, meta, None, None)
     kwargs = {
         "backends": backends,
         "warmup": args.warmup,

@@ -367,3 +367,25 @@ def test_a_schedule_must_save_as_its_own_class():
         schedule_to_dict(Bare())
     with pytest.raises(InvalidValue, match="'Cosine'"):
         schedule_from_dict({"type": "Cosine"})
+
+
+def test_analyze_measures_the_sampler_a_directory_describes(tmp_path, monkeypatch):
+    seen = []
+
+    def fake_analyze(spec, **kwargs):
+        seen.append(spec)
+        raise SystemExit(0)  # the spec is all this test needs
+
+    monkeypatch.setattr("policyprune.bench.analysis.analyze", fake_analyze)
+    model, result = pruned("dpt")
+    _, _, schedule, sampler = FAMILIES["dpt"]
+    out = pp.save_pruned(model, result, tmp_path / "p", schedule=schedule, sampler=sampler)
+    with pytest.raises(SystemExit):
+        main(["analyze", str(out), "--backend", "torch"])
+    (spec,) = seen
+    assert (type(spec.sampler).__name__, spec.sampler.nfe, spec.sampler.skip) == (
+        "ConsistencySampler",
+        2,
+        5,
+    )
+    assert torch.equal(spec.sampler.schedule.alphas_cumprod, schedule.alphas_cumprod)
