@@ -25,7 +25,7 @@ Usage:
 
 Example:
     >>> sorted(RECIPES)
-    ['cd-ode', 'cd-ode-online', 'cd-today', 'dmd-2']
+    ['cd-ode', 'cd-ode-online', 'cd-today', 'dmd-1', 'dmd-2']
     >>> student_name("2:8", "learned", "cd-ode", 1)
     '2-8-learned-cd-ode@seed1'
 """
@@ -110,6 +110,10 @@ RECIPES: dict[str, Recipe] = {
     # generator lr), with the teacher-ODE anchor that kept the toy's modes
     "dmd-2": Recipe(
         "dmd", {"nfe": 2, "anchor_weight": 0.5, "anchor": "teacher"}, lr=3e-5, nfes=(2,)
+    ),
+    # the same, one step
+    "dmd-1": Recipe(
+        "dmd", {"nfe": 1, "anchor_weight": 0.5, "anchor": "teacher"}, lr=3e-5, nfes=(1,)
     ),
 }
 
