@@ -320,11 +320,6 @@ def _euler_or_heun(solver: str) -> type[ODESolver]:
     return solvers[solver]
 
 
-def _calls(nfe: int, solver: ODESolver) -> int:
-    """Network calls of ``nfe`` steps: Heun's last step is an Euler step (one call)."""
-    return nfe * solver.calls - (solver.calls - 1)
-
-
 class _ODESampler(Sampler):
     """Shared loop of the deterministic teacher samplers."""
 
@@ -348,6 +343,11 @@ class _ODESampler(Sampler):
 
         x = noise * self._init_scale  # (B, *A)
         return self.solver.solve(denoise, schedule, x, self._path)  # (B, *A)
+
+    @property
+    def network_calls(self) -> int:
+        """``nfe`` steps of ``solver.calls`` each, but the last (Heun's is an Euler step)."""
+        return self.nfe * self.solver.calls - (self.solver.calls - 1)
 
     def extra_repr(self) -> str:
         return super().extra_repr() + f", solver={self.solver!r}"
@@ -492,10 +492,6 @@ class EDMSampler(_ODESampler):
         super().__init__(policy, adapter, schedule, nfe)
         self.solver = cls()
 
-    @property
-    def network_calls(self) -> int:
-        return _calls(self.nfe, self.solver)
-
 
 class FlowSampler(_ODESampler):
     """A flow-matching teacher's ODE sampler: ``nfe`` Euler (or Heun) steps from pure noise.
@@ -531,10 +527,6 @@ class FlowSampler(_ODESampler):
         nfe = int(check_int("nfe", nfe, low=1))  # type: ignore[arg-type]
         super().__init__(policy, adapter, schedule.with_steps(nfe), nfe)
         self.solver = cls()
-
-    @property
-    def network_calls(self) -> int:
-        return _calls(self.nfe, self.solver)
 
 
 class DDPMSampler(Sampler):
