@@ -146,6 +146,16 @@ def train_side_states(n: int, data_path: Path = DEFAULT_DATA) -> np.ndarray:
     return np.asarray(buf.data["state"][starts[np.sort(train_eps)[:n]]], dtype=np.float64)
 
 
+def stage_key(scheme: str, selection: str, seed: int = 0) -> str:
+    """The folder name of a stage 1 under ``<run>/prune`` (``@seedK`` only for seeds other
+    than 0).
+
+    >>> stage_key("4:8", "learned", 1)
+    '4-8-learned@seed1'
+    """
+    return f"{scheme.replace(':', '-')}-{selection}" + ("" if seed == 0 else f"@seed{seed}")
+
+
 def student_name(scheme: str, selection: str, recipe: str, seed: int = 0) -> str:
     """The folder name of a student (``@seedK`` only for training seeds other than 0)."""
     name = f"{scheme.replace(':', '-')}-{selection}-{recipe}"
@@ -179,7 +189,7 @@ class Students:
         self, scheme: str, selection: str, seed: int
     ) -> tuple[nn.Module, pp.PruneResult, dict[str, Any]]:
         """Pruned + fine-tuned model and its meta (cached in ``<run>/prune``)."""
-        key = f"{scheme.replace(':', '-')}-{selection}" + ("" if seed == 0 else f"@seed{seed}")
+        key = stage_key(scheme, selection, seed)
         pdir = self.run / "prune" / key
         loaded = load_stage(pdir, self.mcfg)
         if loaded is None:
@@ -206,7 +216,7 @@ class Students:
         teacher's epsilon as target), with an EMA and a curve of the EMA model's DDPM-100 score
         on the curve states every ``curve_every`` steps (cached as its own stage)."""
         base, result, base_meta = self.stage1(scheme, selection, seed)
-        key = f"{scheme.replace(':', '-')}-{selection}" + ("" if seed == 0 else f"@seed{seed}")
+        key = stage_key(scheme, selection, seed)
         pdir = self.run / "prune" / f"{key}+{loss}{steps}"
         loaded = load_stage(pdir, self.mcfg)
         if loaded is not None:
@@ -250,8 +260,8 @@ class Students:
         save_stage(pdir, model.eval(), result, meta)
         return load_stage(pdir, self.mcfg)  # type: ignore[return-value]
 
-    def score(self, sampler: nn.Module) -> dict[str, Any]:
-        """Closed-loop mean score on the training-side states, seed 0."""
+    def score(self, sampler: nn.Module, seeds: tuple[int, ...] = (0,)) -> dict[str, Any]:
+        """Closed-loop mean score on the training-side states (seed 0 unless ``seeds``)."""
         mcfg = self.mcfg
         rng = torch.get_rng_state()  # the curve must not shift the training's random stream
         try:
@@ -260,7 +270,7 @@ class Students:
                     sampler, self.normalizer, mcfg.n_obs_steps, mcfg.n_action_steps, s
                 ),
                 self.states,
-                (0,),
+                seeds,
                 progress=False,
                 n_obs_steps=mcfg.n_obs_steps,
                 n_action_steps=mcfg.n_action_steps,
@@ -292,29 +302,9 @@ class Students:
             for positions in options:
                 probe = {**info, "sampling": {"positions": {str(nfe): positions}}}
                 sampler = student_sampler(model, self.mcfg, probe, nfe)
-                rng = torch.get_rng_state()
-                try:
-                    ev = evaluate(
-                        lambda s, smp=sampler: ChunkPolicy(
-                            smp,
-                            self.normalizer,
-                            self.mcfg.n_obs_steps,
-                            self.mcfg.n_action_steps,
-                            s,
-                        ),
-                        self.states,
-                        seeds,
-                        progress=False,
-                        n_obs_steps=self.mcfg.n_obs_steps,
-                        n_action_steps=self.mcfg.n_action_steps,
-                    )
-                finally:
-                    torch.set_rng_state(rng)
-                rows.append({"positions": positions, "score": ev["mean_score"]})
-                print(
-                    f"[{_now()}] {out_dir.name} NFE {nfe} {positions}: {ev['mean_score']:.3f}",
-                    flush=True,
-                )
+                score = self.score(sampler, seeds)["score"]
+                rows.append({"positions": positions, "score": score})
+                print(f"[{_now()}] {out_dir.name} NFE {nfe} {positions}: {score:.3f}", flush=True)
             tried[str(nfe)] = rows
             chosen[str(nfe)] = max(rows, key=lambda r: r["score"])["positions"]
         sampling = {
