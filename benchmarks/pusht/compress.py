@@ -294,20 +294,11 @@ def distill_stage(
 def consistency_sampler(
     model: nn.Module, cfg: ModelConfig, nfe: int, distill_meta: dict[str, Any]
 ) -> ConsistencySampler:
-    """The multistep consistency sampler with the distillation's resolved settings."""
-    d = distill_meta["distill"]
-    return ConsistencySampler(
-        model,
-        pp.get_adapter(model),
-        cfg.schedule(),
-        nfe,
-        skip=d["skip"],
-        sigma_data=d["sigma_data"],
-        time_scale=d["time_scale"],
-        # an epsilon-parameterised student read as an x0 predictor would sample garbage
-        parameterization=d.get("parameterization", "sample"),
-        eps_alpha_min=d.get("eps_alpha_min"),
-    )
+    """The multistep consistency sampler with the distillation's resolved settings (the same
+    builder as the Table 2 scorer's, :func:`benchmarks.pusht.table2.student_sampler`)."""
+    from .table2 import student_sampler  # table2 imports nothing from here: no cycle
+
+    return student_sampler(model, cfg, {"kind": "cd", "config": distill_meta["distill"]}, nfe)
 
 
 def teacher_sampler(model: nn.Module, cfg: ModelConfig, kind: str, nfe: int) -> nn.Module:

@@ -301,8 +301,7 @@ def student_sampler(
     schedule = cfg.schedule()
     if info["kind"] == "cd":
         d = DistillConfig.from_dict(info["config"]).resolve(schedule)
-        # built here rather than by compress.consistency_sampler: a student may carry sampling
-        # positions / noise scale chosen after training
+        # a student may carry sampling positions / noise scale chosen after training
         sampling = info.get("sampling") or {}
         positions = (sampling.get("positions") or {}).get(str(nfe))
         return ConsistencySampler(
