@@ -54,6 +54,8 @@ _LAZY = {
     "prune_and_finetune": "policyprune.prune.finetune",
     "load_diffusion_policy": "policyprune.adapters.dpt.checkpoint",
     "DistributionMatchingConfig": "policyprune.distill",
+    "TrajectoryConfig": "policyprune.distill",
+    "TrajectoryDistiller": "policyprune.distill",
     "fit": "policyprune.train",
     "GenericAdapter": "policyprune.generic",
     "with_example_inputs": "policyprune.inputs",

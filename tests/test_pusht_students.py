@@ -53,3 +53,81 @@ def test_teacher_matching_loss_is_zero_for_the_teacher_and_positive_for_another_
     loss(student).backward()
     assert all(p.grad is None for p in teacher.parameters())
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in student.parameters())
+
+
+def _tiny_data(n: int):
+    """A stand-in for the training windows: ``len(train)`` and ``batch(index)``."""
+    cfg = ModelConfig(n_layer=1, n_head=2, n_emb=16)
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(n, cfg.n_obs_steps, cfg.obs_dim, generator=g)
+    act = torch.randn(n, cfg.horizon, cfg.action_dim, generator=g)
+
+    class Data:
+        train = range(n)
+
+        def batch(self, index):
+            index = torch.as_tensor(index)
+            return {"action": act[index], "cond": {"cond": obs[index]}}
+
+    return cfg, Data()
+
+
+def test_bank_build_resumes_to_the_same_numbers_and_is_the_teachers_sampler(tmp_path, monkeypatch):
+    import policyprune as pp
+    from benchmarks.pusht import bank as bank_mod
+    from policyprune.distill import TrajectoryConfig, TrajectoryDistiller
+    from policyprune.sampling import DPMSolverSampler
+
+    monkeypatch.setattr(bank_mod, "CHUNK", 4)
+    cfg, data = _tiny_data(10)
+    torch.manual_seed(0)
+    teacher = cfg.build().eval()
+    config = TrajectoryConfig(nfe=2, teacher_nfe=10)
+
+    def distiller():
+        return TrajectoryDistiller(teacher, cfg.build(), cfg.schedule(), config=config)
+
+    whole = bank_mod.build_bank(distiller(), data, tmp_path / "a", passes=2)
+    assert whole["trajectory"].shape == (20, 11, cfg.horizon, cfg.action_dim)
+    # killed after two chunks: the rebuilt bank is the same, bit for bit
+    (tmp_path / "b").mkdir()
+    for name in sorted(p.name for p in (tmp_path / "a").glob("chunk-*"))[:2]:
+        (tmp_path / "b" / name).write_bytes((tmp_path / "a" / name).read_bytes())
+    again = bank_mod.build_bank(distiller(), data, tmp_path / "b", passes=2)
+    assert all(torch.equal(whole[k], again[k]) for k in whole)
+    # the two passes drew different noise for the same windows
+    assert not torch.equal(whole["noise"][:10], whole["noise"][10:])
+    # each endpoint is the teacher's DPM-Solver++(2M)-10 sample from the stored noise
+    ref = DPMSolverSampler(teacher, pp.get_adapter(teacher), cfg.schedule(), 10, clipped_eps=True)
+    with torch.no_grad():
+        out = ref(whole["noise"], {"cond": whole["cond"]})
+    assert torch.allclose(out, whole["trajectory"][:, -1], atol=1e-6)
+    # a distiller on another grid refuses the bank
+    other = TrajectoryDistiller(
+        teacher, cfg.build(), cfg.schedule(), config=TrajectoryConfig(nfe=2, teacher_nfe=20)
+    )
+    import pytest
+
+    with pytest.raises(ValueError, match="grid"):
+        bank_mod.build_bank(other, data, tmp_path / "a", passes=2)
+
+
+def test_bank_batches_resume_where_they_stopped():
+    from benchmarks.pusht.bank import BankBatches
+
+    bank = {
+        "cond": torch.arange(10.0).reshape(10, 1, 1),
+        "noise": torch.zeros(10, 2, 1),
+        "trajectory": torch.arange(10.0).reshape(10, 1, 1, 1).repeat(1, 3, 2, 1),
+    }
+    a = BankBatches(bank, 3, seed=1)
+    first = [b["cond"]["cond"].flatten().tolist() for b in a]
+    second = [b["cond"]["cond"].flatten().tolist() for b in a]
+    assert first != second and len(first) == 3
+    b = BankBatches(bank, 3, seed=1)
+    b.load_state_dict(a.state_dict())
+    a_next = [x["cond"]["cond"].flatten().tolist() for x in a]
+    b_next = [x["cond"]["cond"].flatten().tolist() for x in b]
+    assert a_next == b_next
+    batch = next(iter(BankBatches(bank, 3, seed=1)))
+    assert torch.equal(batch["action"], batch["trajectory"][:, -1])

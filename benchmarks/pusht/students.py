@@ -25,7 +25,7 @@ Usage:
 
 Example:
     >>> sorted(RECIPES)
-    ['cd-ode', 'cd-ode-online', 'cd-today', 'dmd-1', 'dmd-2']
+    ['cd-ode', 'cd-ode-online', 'cd-today', 'dmd-1', 'dmd-2', 'traj-1', 'traj-2', 'traj-4']
     >>> student_name("2:8", "learned", "cd-ode", 1)
     '2-8-learned-cd-ode@seed1'
 """
@@ -55,8 +55,12 @@ from policyprune.distill import (
     DistillConfig,
     DistributionMatchingConfig,
     DistributionMatchingDistiller,
+    TrajectoryConfig,
+    TrajectoryDistiller,
 )
 from policyprune.train import fit
+
+from .bank import BankBatches, bank_cpu_minutes, bank_name, build_bank
 
 from .compress import (
     Batches,
@@ -76,6 +80,8 @@ HERE = Path(__file__).resolve().parent
 TEACHER = HERE / "results" / "teacher"
 RUN = HERE / "runs" / "pilot"
 RESULTS = HERE / "results" / "pilot"
+#: passes over the training windows in the trajectory bank (fresh noise each)
+BANK_PASSES = 2
 
 
 @dataclass(frozen=True)
@@ -111,6 +117,16 @@ RECIPES: dict[str, Recipe] = {
     "dmd-2": Recipe(
         "dmd", {"nfe": 2, "anchor_weight": 0.5, "anchor": "teacher"}, lr=3e-5, nfes=(2,)
     ),
+    # trajectory distillation: the student's own 4 / 2 / 1-step DDIM regressed onto the
+    # teacher's DPM-Solver++(2M)-20 ODE with epsilon from the clipped x0 (the audit's 99.9 %
+    # sampler), the student unrolled from the noise, endpoint loss, true clamp gradient, over a
+    # bank of 2 passes of trajectories. First position 95, not 100: at 100 the cosine
+    # schedule's sqrt(abar) is 5e-4, so the x0 estimate there is clamp noise; a 400-step probe
+    # on 4096 windows (D4) took the endpoint error 0.00268 -> 0.00177 from 95 and
+    # 0.00422 -> 0.00280 from 100; lr 1e-3 (and straight-through clipping) diverged.
+    "traj-4": Recipe("traj", {"nfe": 4, "positions": [95, 70, 45, 20]}, lr=3e-4, nfes=(4,)),
+    "traj-2": Recipe("traj", {"nfe": 2, "positions": [95, 45]}, lr=3e-4, nfes=(2,)),
+    "traj-1": Recipe("traj", {"nfe": 1, "positions": [95]}, lr=3e-4, nfes=(1,)),
     # the same, one step
     "dmd-1": Recipe(
         "dmd", {"nfe": 1, "anchor_weight": 0.5, "anchor": "teacher"}, lr=3e-5, nfes=(1,)
@@ -171,7 +187,7 @@ def build_samplers(
 
     info = {"kind": kind, "config": config}
     if kind != "cd":
-        nfes = (len(config["positions"]),)
+        nfes = (len(config["positions"] or ()) or config["nfe"],)
     return {k: student_sampler(model, mcfg, info, k) for k in nfes}
 
 
@@ -259,6 +275,17 @@ class Students:
         }
         save_stage(pdir, model.eval(), result, meta)
         return load_stage(pdir, self.mcfg)  # type: ignore[return-value]
+
+    def bank(self, d: TrajectoryDistiller, passes: int) -> dict[str, torch.Tensor]:
+        """The teacher's trajectories for ``d``'s solver (built once, in ``<run>/banks/``;
+        :mod:`.bank`), shared by every trajectory student of this teacher and solver; its
+        build time is recorded in ``bank.json`` and in each student's ``cpu_minutes``."""
+        # a separate distiller object: the build moves its random-stream counter
+        probe = TrajectoryDistiller(self.teacher, d.student, d.schedule, config=d.user_config)
+        return build_bank(probe, self.data, self.bank_dir(d, passes), passes)
+
+    def bank_dir(self, d: TrajectoryDistiller, passes: int) -> Path:
+        return self.run / "banks" / bank_name(d, passes)
 
     def score(self, sampler: nn.Module, seeds: tuple[int, ...] = (0,)) -> dict[str, Any]:
         """Closed-loop mean score on the training-side states (seed 0 unless ``seeds``)."""
@@ -395,6 +422,21 @@ class Students:
 
             def final() -> tuple[nn.Module, dict[str, Any]]:
                 return d.target, d.config.to_dict()
+        elif cand.kind == "traj":
+            d = TrajectoryDistiller(
+                self.teacher,
+                student,
+                self.mcfg.schedule(),
+                config=TrajectoryConfig(seed=seed, **cand.config),
+            )
+            opt = torch.optim.AdamW(
+                student.parameters(), lr=cand.lr, betas=(0.9, 0.95), weight_decay=1e-3
+            )
+            after = []
+            bank = self.bank(d, BANK_PASSES)
+
+            def final() -> tuple[nn.Module, dict[str, Any]]:
+                return d.student, d.config.to_dict()
         else:
             d = DistributionMatchingDistiller(
                 self.teacher,
@@ -431,10 +473,15 @@ class Students:
             last["t"] = time.perf_counter()
 
         out_dir.mkdir(parents=True, exist_ok=True)
+        batches = (
+            BankBatches(bank, Budget().batch_size, seed + 2)
+            if cand.kind == "traj"
+            else Batches(self.data, Budget().batch_size, seed + 2)
+        )
         fit(
             student,
             d.loss,
-            Batches(self.data, Budget().batch_size, seed + 2),
+            batches,
             opt,
             steps,
             after_step=after,
@@ -467,6 +514,11 @@ class Students:
                 "cpu_minutes": {
                     "stage1": stage_meta.get("cpu_minutes", stage_meta["minutes"] * self.threads),
                     "distill": curve["train_seconds"] / 60 * self.threads,
+                    **(
+                        {"bank_shared": bank_cpu_minutes(self.bank_dir(d, BANK_PASSES))}
+                        if cand.kind == "traj"
+                        else {}
+                    ),
                 },
                 "teacher": {"path": str(self.teacher_dir), "step": self.tmeta.get("step")},
                 "curve": curve["points"],
@@ -620,10 +672,21 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="pick each finished consistency student's re-noise positions (NFE 4, 2)",
     )
+    p.add_argument(
+        "--bank",
+        action="store_true",
+        help="only build the teacher-trajectory bank of the traj recipes (once, before them)",
+    )
     p.add_argument("--report", action="store_true")
     p.add_argument("--out", type=Path, default=RESULTS)
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
+    if a.bank:
+        runner = Students(a.run, a.curve_states, a.threads, a.teacher)
+        probe = TrajectoryDistiller(
+            runner.teacher, copy.deepcopy(runner.teacher), runner.mcfg.schedule()
+        )
+        runner.bank(probe, BANK_PASSES)
     if a.recipes or a.references or a.stage1_loss:
         runner = Students(a.run, a.curve_states, a.threads, a.teacher)
         cmd = "python -m benchmarks.pusht.students " + " ".join(

@@ -50,10 +50,10 @@ from torch import nn
 
 import policyprune as pp
 from policyprune.bench.latency import torch_threads
-from policyprune.distill import DistillConfig, DistributionMatchingConfig
+from policyprune.distill import DistillConfig, DistributionMatchingConfig, TrajectoryConfig
 from policyprune.distill.distribution_matching import GeneratorSampler
 from policyprune.errors import InvalidValue, check_choice, check_int
-from policyprune.sampling import ConsistencySampler, DDPMSampler
+from policyprune.sampling import ConsistencySampler, DDIMSampler, DDPMSampler
 
 from .env_runner import MAX_STEPS, evaluate, load_eval_states
 from .measure import (
@@ -97,7 +97,9 @@ ORDER_TARGETS = (("D4", "4:8"), ("D2", "2:8"))
 LATENCY_GRAPH_NFE = 4
 LATENCY_REPEATS = 50
 _PREFIX = {"learned": "lightdp", "svd": "svd", "first": "first"}
-_METHOD = {"cd": "cm", "dmd": "dmd"}
+_METHOD = {"cd": "cm", "dmd": "dmd", "traj": "traj"}
+#: the parts of a student's cost (``student.json`` ``cpu_minutes``) a row's total sums
+_CPU_PARTS = ("stage1", "distill", "bank_shared")
 
 
 # ---- bootstrap --------------------------------------------------------------------------------
@@ -202,9 +204,11 @@ def load_student_info(directory: str | os.PathLike) -> dict[str, Any]:
         raise InvalidValue(f"{d}/student.json: nfes", "a non-empty list of ints", repr(nfes))
     for i, k in enumerate(nfes):
         check_int(f"{d}/student.json: nfes[{i}]", k, low=1)
-    if info["kind"] == "dmd" and len(nfes) != 1:
+    if info["kind"] in ("dmd", "traj") and len(nfes) != 1:
         raise InvalidValue(
-            f"{d}/student.json: nfes", "exactly one NFE for a dmd generator", repr(nfes)
+            f"{d}/student.json: nfes",
+            f"exactly one NFE for a {info['kind']} student (trained at its positions)",
+            repr(nfes),
         )
     return info
 
@@ -316,6 +320,18 @@ def student_sampler(
             noise_scale=float(sampling.get("noise_scale", 1.0)),
             parameterization=d.parameterization,
             eps_alpha_min=d.eps_alpha_min,
+        )
+    if info["kind"] == "traj":
+        tc = TrajectoryConfig.from_dict(info["config"]).resolve(schedule)
+        if nfe != tc.nfe:
+            raise InvalidValue("nfe", f"{tc.nfe} (the student's trained positions)", nfe)
+        return DDIMSampler(
+            model,
+            pp.get_adapter(model),
+            schedule,
+            tc.nfe,
+            clipped_eps=tc.clipped_eps,
+            positions=list(tc.positions or ()),
         )
     dm = DistributionMatchingConfig.from_dict(info["config"]).resolve(schedule)
     positions = tuple(dm.positions or ())
@@ -442,7 +458,7 @@ def _method(cell: Cell, depth: int) -> str:
         return "DP-T"
     info = cell.info
     n, m = _scheme(info["scheme"])
-    k = {"cd": "CM", "dmd": "DMD"}[cell.kind]
+    k = {"cd": "CM", "dmd": "DMD", "traj": "TRAJ"}[cell.kind]
     if info["selection"] == "learned":
         return f"DP-T-D{depth}/{n}-{m} {k}"
     what = {"first": "first-N truncation", "svd": "SVD-score selection"}[info["selection"]]
@@ -486,7 +502,7 @@ def make_row(
         "success_rate": float(success),
         "n_states": int(scores.shape[1]),
         "seeds": seeds,
-        "sampler": {"ddpm": "ddpm", "cd": "cm", "dmd": "dmd"}[cell.kind],
+        "sampler": {"ddpm": "ddpm", "cd": "cm", "dmd": "dmd", "traj": "ddim"}[cell.kind],
         "selection": info.get("selection"),
         "scheme": info.get("scheme"),
         "kept": kept,
@@ -505,10 +521,9 @@ def make_row(
         "kind": cell.kind if cell.kind != "ddpm" else None,
         "training_seed": info.get("training_seed"),
         "primary_training_seed": cell.primary,
-        "cpu_minutes": (float(cpu.get("stage1", 0.0)) + float(cpu.get("distill", 0.0)))
-        if cpu
-        else None,
-        "cpu_minutes_parts": {k: cpu.get(k) for k in ("stage1", "distill")} if cpu else None,
+        # a trajectory student's shared teacher-trajectory bank is counted in full in each
+        "cpu_minutes": sum(float(cpu.get(k) or 0.0) for k in _CPU_PARTS) if cpu else None,
+        "cpu_minutes_parts": {k: cpu.get(k) for k in _CPU_PARTS if k in cpu} if cpu else None,
         "distill_steps": info.get("steps"),
         "curve": _short_curve(info.get("curve") or []),
         "student": None if cell.student_dir is None else _rel(cell.student_dir),
@@ -1000,8 +1015,8 @@ def rescore(
         teacher = Teacher.load(teacher_dir)
         info = load_student_info(d)
         nfes = info["nfes"] if nfe is None else [nfe]
-        if nfe is not None and nfe not in info["nfes"] and info["kind"] == "dmd":
-            raise InvalidValue("--nfe", f"one of {info['nfes']} (a dmd generator)", nfe)
+        if nfe is not None and nfe not in info["nfes"] and info["kind"] in ("dmd", "traj"):
+            raise InvalidValue("--nfe", f"one of {info['nfes']} (a {info['kind']} student)", nfe)
         cell = Cell("student", 0, info["kind"], d, info)
         _check_teacher(cell, teacher)
         model, _ = load_student_model(d, teacher.cfg)

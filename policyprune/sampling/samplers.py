@@ -325,9 +325,23 @@ class _ODESampler(Sampler):
 
     solver: ODESolver
 
-    def __init__(self, policy: nn.Module, adapter: Adapter, schedule: Schedule, nfe: int) -> None:
+    def __init__(
+        self,
+        policy: nn.Module,
+        adapter: Adapter,
+        schedule: Schedule,
+        nfe: int,
+        positions: Sequence[int] | None = None,
+    ) -> None:
+        if positions is not None:
+            # explicit positions (a trajectory-distilled student's own): they set the step count
+            positions = _check_positions(positions, schedule)
+            if nfe != len(positions):
+                raise InvalidValue(
+                    "nfe", f"len(positions) = {len(positions)} when positions are given", nfe
+                )
         super().__init__(policy, adapter, schedule, nfe)
-        self.positions = schedule.sampling_positions(nfe, 1)
+        self.positions = positions or schedule.sampling_positions(nfe, 1)
         self._path = [*self.positions, 0]
         self._init_scale = schedule.init_noise_scale(self.positions[0])
 
@@ -363,6 +377,8 @@ class DDIMSampler(_ODESampler):
     :class:`DDPMSampler` on the same grid). Stochastic DDIM takes ``step_noise`` like DDPM.
 
     ``clipped_eps=True`` re-derives epsilon from the clipped x0 (see the module docstring).
+    ``positions``: explicit grid positions, largest first, instead of the even spread (``nfe``
+    must equal their count): a trajectory-distilled student's own.
 
     With ``nfe = num_train_timesteps`` it visits every timestep; the ``trailing`` spacing
     (timesteps 99, 74, 49, 24 for ``nfe = 4`` of 100) starts at the noisiest one.
@@ -386,11 +402,12 @@ class DDIMSampler(_ODESampler):
         *,
         eta: float = 0.0,
         clipped_eps: bool = False,
+        positions: Sequence[int] | None = None,
     ) -> None:
         if not isinstance(schedule, DiscreteSchedule):
             raise TypeError(f"schedule: expected a DiscreteSchedule, got {type(schedule).__name__}")
         eta = float(check_real("eta", eta, low=0))  # type: ignore[arg-type]
-        super().__init__(policy, adapter, schedule, nfe)
+        super().__init__(policy, adapter, schedule, nfe, positions)
         self.eta = eta
         self.solver = DDIMSolver(clipped_eps=clipped_eps)
         self.clipped_eps = clipped_eps

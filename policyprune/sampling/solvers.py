@@ -127,9 +127,23 @@ expected a DiscreteSchedule, got EDMSchedule (kind 'sigma')
         >>> DDIMSolver().solve(lambda x, n: torch.ones_like(x), s, torch.zeros(1), [10, 5, 0])
         tensor([1.])
         """
+        return self.solve_states(denoise, schedule, x, path)[-1]
+
+    def solve_states(
+        self, denoise: Denoiser, schedule: Schedule, x: Tensor, path: Sequence[Positions]
+    ) -> list[Tensor]:
+        """Like :meth:`solve`, but every state: ``len(path) - 1`` tensors, the one after each
+        step (trajectory distillation records the teacher's path with it).
+
+        >>> s = DiscreteSchedule.make(10, prediction_type="sample")
+        >>> len(DDIMSolver().solve_states(lambda x, n: x, s, torch.zeros(1), [10, 5, 0]))
+        2
+        """
+        states = []
         for n_from, n_to in zip(path[:-1], path[1:]):
             x = self.step(denoise, schedule, x, n_from, n_to)  # (B, ...)
-        return x
+            states.append(x)
+        return states
 
     def __repr__(self) -> str:
         extra = "clipped_eps=True" if self.clipped_eps else ""
@@ -204,11 +218,12 @@ class DPMSolverPP2M(ODESolver):
     def _coeffs(self, schedule: Schedule, n: Positions, like: Tensor) -> tuple[Any, Any]:
         return schedule._noise_coeffs(n, like)
 
-    def solve(
+    def solve_states(
         self, denoise: Denoiser, schedule: Schedule, x: Tensor, path: Sequence[Positions]
-    ) -> Tensor:
+    ) -> list[Tensor]:
         self.check(schedule)
         prev: tuple[Tensor, Any] | None = None  # (x0, lambda) of the previous step
+        states = []
         for n_from, n_to in zip(path[:-1], path[1:]):
             a_s, b_s = self._coeffs(schedule, n_from, x)
             a_t, b_t = self._coeffs(schedule, n_to, x)
@@ -217,7 +232,8 @@ class DPMSolverPP2M(ODESolver):
             d = x0 if prev is None else self._second_order(x0, lam_s, prev, a_t, b_t)
             x = (b_t / b_s) * x_s + (a_t - a_s * b_t / b_s) * d  # (B, ...)
             prev = (x0, lam_s)
-        return x
+            states.append(x)
+        return states
 
     @staticmethod
     def _second_order(x0: Tensor, lam_s: Any, prev: tuple[Tensor, Any], a_t: Any, b_t: Any) -> Any:
