@@ -692,7 +692,14 @@ def baked_schedule_line(schedule: Any, meta: Any) -> str:
 
 
 # ---- entry point ----------------------------------------------------------------------------
-SUBCOMMANDS: tuple[Callable[[Any], None], ...] = (add_analyze, add_export)
+def add_compress(sub: Any) -> None:
+    """Register ``policyprune compress`` (:mod:`policyprune.compress.command`)."""
+    from .compress.command import add_compress as add
+
+    add(sub)
+
+
+SUBCOMMANDS: tuple[Callable[[Any], None], ...] = (add_analyze, add_export, add_compress)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -102,7 +102,7 @@ def test_rollout_endpoint_is_the_exported_samplers_error():
         out = d.sampler()(bank["noise"], bank["cond"])
     # the sampler clamps, training clips straight-through: same values
     assert torch.allclose(loss, (out - bank["trajectory"][:, -1]).pow(2).mean(), rtol=1e-5)
-    assert d.sampler().positions == [100, 75, 50, 25]
+    assert d.sampler().positions == [95, 70, 45, 20]  # the default: from the grid's second point
 
 
 def test_gradients_reach_the_student_only():
@@ -143,7 +143,7 @@ def test_clip_gradient_is_the_clamps_unless_straight_through(straight_through):
 
 def test_resume_from_a_saved_state_is_bit_identical(tmp_path):
     def run(d, opt, steps):
-        for i in range(steps):
+        for _ in range(steps):
             opt.zero_grad()
             d.loss(_batch(seed=10 + d.draws)).backward()
             opt.step()
@@ -254,10 +254,82 @@ def test_student_approaches_the_teachers_ddpm_samples(positions):
             d.loss({"action": torch.zeros(256, 2), "cond": {"c": c}}).backward()
             opt.step()
         after = gmm.score_samplers({"s": d.sampler()}, refs)["s"]
-        ddim = DDIMSampler(teacher, adapter, sched, len(positions), clipped_eps=True,
-                           positions=list(positions))
+        ddim = DDIMSampler(
+            teacher, adapter, sched, len(positions), clipped_eps=True, positions=list(positions)
+        )
         teacher_ddim = gmm.score_samplers({"t": ddim}, refs)["t"]
     finally:
         torch.set_num_threads(threads)
     assert after <= 0.5 * before, (before, after)
     assert after <= 0.5 * teacher_ddim, (after, teacher_ddim)
+
+
+# ---- the trajectory bank (policyprune.distill.bank) -------------------------------------------
+class _Windows:
+    """Training windows: ``len`` and ``batch(index)``."""
+
+    def __init__(self, n: int):
+        g = torch.Generator().manual_seed(0)
+        self.c = torch.rand(n, 1, generator=g)
+        self.a = gmm.sample_actions(self.c, g)
+
+    def __len__(self):
+        return len(self.c)
+
+    def batch(self, index):
+        index = torch.as_tensor(index)
+        return {"action": self.a[index], "cond": {"c": self.c[index]}}
+
+
+def test_bank_build_resumes_to_the_same_numbers_and_is_the_teachers_sampler(tmp_path):
+    from policyprune.distill.bank import build_bank
+
+    def distiller(teacher_nfe=10):
+        return _make(TrajectoryConfig(nfe=2, teacher_nfe=teacher_nfe), student_seed=3)
+
+    windows = _Windows(10)
+    d = distiller()
+    d.draws = 5
+    whole = build_bank(d, windows, tmp_path / "a", passes=2, chunk=4)
+    assert d.draws == 5  # the caller's stream is left where it was
+    assert whole["trajectory"].shape == (20, 11, 2) and torch.equal(
+        whole["cond"]["c"][:10], windows.c
+    )
+    # killed after two chunks: the rebuilt bank is the same, bit for bit
+    (tmp_path / "b").mkdir()
+    for name in sorted(p.name for p in (tmp_path / "a").glob("chunk-*"))[:2]:
+        (tmp_path / "b" / name).write_bytes((tmp_path / "a" / name).read_bytes())
+    again = build_bank(distiller(), windows, tmp_path / "b", passes=2, chunk=4)
+    for k in ("noise", "trajectory"):
+        assert torch.equal(whole[k], again[k])
+    # the two passes drew different noise for the same windows
+    assert not torch.equal(whole["noise"][:10], whole["noise"][10:])
+    # each endpoint is the teacher's DPM-Solver++(2M)-10 sample from the stored noise
+    ref = DPMSolverSampler(d.teacher, d.adapter, d.schedule, 10, clipped_eps=True)
+    with torch.no_grad():
+        out = ref(whole["noise"], whole["cond"])
+    assert torch.equal(out, whole["trajectory"][:, -1])
+    # a distiller on another grid refuses the bank
+    with pytest.raises(InvalidValue, match="grid"):
+        build_bank(distiller(20), windows, tmp_path / "a", passes=2, chunk=4)
+
+
+def test_bank_batches_resume_where_they_stopped_and_train_the_student():
+    from policyprune.distill.bank import BankBatches
+
+    d = _make(TrajectoryConfig(nfe=2, teacher_nfe=10), student_seed=3)
+    bank = d.trajectories(_batch(10))
+    bank = {"cond": bank["cond"], "noise": bank["noise"], "trajectory": bank["trajectory"]}
+    a = BankBatches(bank, 3, seed=1)
+    first = [b["noise"].sum().item() for b in a]
+    second = [b["noise"].sum().item() for b in a]
+    assert first != second and len(first) == 3
+    b = BankBatches(bank, 3, seed=1)
+    b.load_state_dict(a.state_dict())
+    assert [x["noise"].sum().item() for x in a] == [x["noise"].sum().item() for x in b]
+    batch = next(iter(BankBatches(bank, 3, seed=1)))
+    assert torch.equal(batch["action"], batch["trajectory"][:, -1])
+    # a bank batch gives the same loss as the distiller's own trajectories of that noise
+    draws = d.draws
+    loss = d.loss(batch)
+    assert torch.isfinite(loss) and d.draws == draws + 1  # no teacher solve drew noise

@@ -404,6 +404,37 @@ class DiffusionPolicyCheckpoint:
     config: dict[str, Any]  # the whole workspace config, plain
     model_kwargs: dict[str, Any]  # TransformerForDiffusion(**model_kwargs) rebuilds the denoiser
 
+    def dataset_hints(self) -> dict[str, Any]:
+        """How the workspace's ``task.dataset`` built observations and its split, as
+        ``{"obs_keys": "keypoint,state:2" | None, "action_key": str, "val_ratio": float,
+        "split_seed": int}`` (:func:`policyprune.compress.windows.parse_obs_keys` syntax).
+        Push-T's ``PushTLowdimDataset`` concatenates the flattened ``obs_key`` (keypoints) with
+        the first two columns of ``state_key`` (the agent position); a dataset class not known
+        here gives ``obs_keys=None`` (the caller must say).
+
+        >>> from types import SimpleNamespace
+        >>> cfg = {"task": {"dataset": {"_target_": "x.PushTLowdimDataset", "obs_key": "keypoint",
+        ...        "state_key": "state", "action_key": "action", "val_ratio": 0.02, "seed": 42}}}
+        >>> DiffusionPolicyCheckpoint.dataset_hints(SimpleNamespace(config=cfg))["obs_keys"]
+        'keypoint,state:2'
+        """
+        task = self.config.get("task") if isinstance(self.config, Mapping) else None
+        ds = task.get("dataset") if isinstance(task, Mapping) else None
+        ds = ds if isinstance(ds, Mapping) else {}
+        target = _short(ds.get("_target_")) if ds else ""
+        obs_keys = None
+        if target == "PushTLowdimDataset":
+            obs_keys = f"{ds.get('obs_key', 'keypoint')},{ds.get('state_key', 'state')}:2"
+        elif isinstance(ds.get("obs_key"), str) and "state_key" not in ds:
+            obs_keys = ds["obs_key"]
+        return {
+            "obs_keys": obs_keys,
+            "action_key": str(ds.get("action_key", "action")),
+            "val_ratio": float(ds.get("val_ratio", 0.02)),
+            "split_seed": int(ds.get("seed", 42)),
+            "dataset_class": target or None,
+        }
+
 
 _MODEL_FIELDS = {
     "input_dim",

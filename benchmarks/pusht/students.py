@@ -58,9 +58,8 @@ from policyprune.distill import (
     TrajectoryConfig,
     TrajectoryDistiller,
 )
+from policyprune.distill.bank import BankBatches, bank_cpu_minutes, bank_name, build_bank
 from policyprune.train import fit
-
-from .bank import BankBatches, bank_cpu_minutes, bank_name, build_bank
 
 from .compress import (
     Batches,
@@ -278,11 +277,13 @@ class Students:
 
     def bank(self, d: TrajectoryDistiller, passes: int) -> dict[str, torch.Tensor]:
         """The teacher's trajectories for ``d``'s solver (built once, in ``<run>/banks/``;
-        :mod:`.bank`), shared by every trajectory student of this teacher and solver; its
+        :mod:`policyprune.distill.bank`), shared by every trajectory student of this teacher and solver; its
         build time is recorded in ``bank.json`` and in each student's ``cpu_minutes``."""
         # a separate distiller object: the build moves its random-stream counter
         probe = TrajectoryDistiller(self.teacher, d.student, d.schedule, config=d.user_config)
-        return build_bank(probe, self.data, self.bank_dir(d, passes), passes)
+        return build_bank(
+            probe, self.data, self.bank_dir(d, passes), passes, log=lambda m: print(m, flush=True)
+        )
 
     def bank_dir(self, d: TrajectoryDistiller, passes: int) -> Path:
         return self.run / "banks" / bank_name(d, passes)

@@ -255,8 +255,9 @@ def plan_cells(student_dirs: Sequence[Path]) -> list[Cell]:
         info = load_student_info(d)
         seed = int(info["training_seed"])
         for k in info["nfes"]:
-            name = cell_name(info["selection"], info["scheme"], info["kind"], k,
-                             None if seed == 0 else seed)
+            name = cell_name(
+                info["selection"], info["scheme"], info["kind"], k, None if seed == 0 else seed
+            )
             if name in seen:
                 raise InvalidValue(
                     "--students",
@@ -361,9 +362,7 @@ def sampler_key(sampler: nn.Module, normalizer: Any, states: np.ndarray, rollout
     """
     h = hashlib.sha256(sampler_fingerprint(sampler).encode())
     # ``training`` is not a setting (ChunkPolicy switches the sampler to eval mode)
-    settings = {
-        k: v for k, v in sorted(vars(sampler).items()) if _simple(v) and k != "training"
-    }
+    settings = {k: v for k, v in sorted(vars(sampler).items()) if _simple(v) and k != "training"}
     h.update(json.dumps(settings, sort_keys=True, default=str).encode())
     for name, t in sorted(normalizer.to_tensors().items()):
         h.update(name.encode())
@@ -405,8 +404,9 @@ def evaluate_cached(
         if str(s) in stored:
             continue
         ev = evaluate(
-            lambda sd: ChunkPolicy(sampler, teacher.normalizer, cfg.n_obs_steps,
-                                   cfg.n_action_steps, sd),
+            lambda sd: ChunkPolicy(
+                sampler, teacher.normalizer, cfg.n_obs_steps, cfg.n_action_steps, sd
+            ),
             states,
             [int(s)],
             progress=False,
@@ -420,8 +420,17 @@ def evaluate_cached(
             "success_rate": float(run["success_rate"]),
         }
         if path is not None:
-            write_json(path, {"cell": name, "split": split, "key": key, **rollout,
-                              "n_states": int(len(states)), "seeds": stored})
+            write_json(
+                path,
+                {
+                    "cell": name,
+                    "split": split,
+                    "key": key,
+                    **rollout,
+                    "n_states": int(len(states)),
+                    "seeds": stored,
+                },
+            )
     scores = np.array([stored[str(s)]["scores"] for s in seeds])  # (seeds, states)
     means = scores.mean(axis=1)
     return {
@@ -487,7 +496,8 @@ def make_row(
     row: dict[str, Any] = {
         "cell": cell.name,
         "method": _method(cell, getattr(model, "n_layer", None) or 0),
-        "group": "main" if cell.kind == "ddpm" or info.get("selection") == "learned"
+        "group": "main"
+        if cell.kind == "ddpm" or info.get("selection") == "learned"
         else "ablation",
         "depth": int(getattr(model, "n_layer", 0)),
         "params_m": params_m(model),
@@ -570,8 +580,16 @@ def check_targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         r = _best(rows, "learned", scheme, nfe)
         t: dict[str, Any] = {"target": label, "scheme": scheme, "nfe": nfe, "minimum": minimum}
         if r is None or r.get("retention") is None:
-            out.append({**t, "cell": None, "measured": None, "ci95": None, "met": None,
-                        "status": "missing"})
+            out.append(
+                {
+                    **t,
+                    "cell": None,
+                    "measured": None,
+                    "ci95": None,
+                    "met": None,
+                    "status": "missing",
+                }
+            )
             continue
         ret, ci = r["retention"], r.get("retention_ci95")
         others = [
@@ -598,8 +616,15 @@ def check_targets(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         label = f"{depth}: learned gates >= SVD-only >= first-N (NFE 4, within seed noise)"
         rs = [_best(rows, sel, scheme, 4) for sel in ("learned", "svd", "first")]
         if any(r is None for r in rs):
-            out.append({"target": label, "cells": [r and r["cell"] for r in rs],
-                        "measured": None, "met": None, "status": "missing"})
+            out.append(
+                {
+                    "target": label,
+                    "cells": [r and r["cell"] for r in rs],
+                    "measured": None,
+                    "met": None,
+                    "status": "missing",
+                }
+            )
             continue
         broken = [(a, b) for a, b in zip(rs, rs[1:]) if a["score"] < b["score"]]
         noise = all(b["score"] - a["score"] < a["score_std"] + b["score_std"] for a, b in broken)
@@ -780,14 +805,15 @@ def score_table(
             else:
                 sampler = DDPMSampler(model, pp.get_adapter(model), teacher.cfg.schedule(), 100)
             evals[cell.name] = {
-                s: evaluate_cached(cell.name, s, sampler, teacher, st, seeds, cache_dir,
-                                   max_steps)
+                s: evaluate_cached(cell.name, s, sampler, teacher, st, seeds, cache_dir, max_steps)
                 for s, st in states.items()
             }
             ref = None if cell.student_dir is None else evals[TEACHER_CELL]
             rows.append(make_row(cell, model, sampler, teacher.cfg, evals[cell.name], ref, kept))
-            _log(f"{cell.name}: score {rows[-1]['score']:.3f}, retention "
-                 f"{rows[-1]['retention'] if rows[-1]['retention'] is not None else float('nan'):.3f}")
+            _log(
+                f"{cell.name}: score {rows[-1]['score']:.3f}, retention "
+                f"{rows[-1]['retention'] if rows[-1]['retention'] is not None else float('nan'):.3f}"
+            )
             if latency:
                 timed_sampler = sampler
                 if cell.nfe > LATENCY_GRAPH_NFE:
@@ -812,9 +838,12 @@ def score_table(
         "machine": machine_info(),
         "load_avg_1m_start": load_start,
         "load_avg_1m_end": os.getloadavg()[0],
-        "teacher": {"path": _rel(teacher.path), "step": teacher.meta.get("step"),
-                    "model": teacher.cfg.to_dict(),
-                    "train_minutes": teacher.meta.get("train_minutes")},
+        "teacher": {
+            "path": _rel(teacher.path),
+            "step": teacher.meta.get("step"),
+            "model": teacher.cfg.to_dict(),
+            "train_minutes": teacher.meta.get("train_minutes"),
+        },
         "states_file": _rel(Path(states_file)),
         "state_sets": state_sets,
         "splits": list(states),
@@ -905,14 +934,16 @@ def markdown(data: dict[str, Any]) -> str:
         f"- **machine**: {json.dumps(h['machine'])}",
         f"- **teacher**: `{h['teacher']['path']}`, step {h['teacher']['step']}",
         f"- **states** (`{h['states_file']}`): "
-        + "; ".join(f"{s}: {v['n_states']} x {v['description']}"
-                    for s, v in h["state_sets"].items()),
+        + "; ".join(
+            f"{s}: {v['n_states']} x {v['description']}" for s, v in h["state_sets"].items()
+        ),
         f"- **seeds**: {h['seeds']}; torch threads {h['threads']}; at most {h['max_steps']} "
         "env steps",
         f"- **retention**: {h['retention']}",
         "",
-        "| cell | method | depth | NFE | score ± std | " + " | ".join(
-            f"{s}" for s in h["splits"]) + " | retention [95 % CI] | success | core-min | "
+        "| cell | method | depth | NFE | score ± std | "
+        + " | ".join(f"{s}" for s in h["splits"])
+        + " | retention [95 % CI] | success | core-min | "
         "latency (ms) |",
         "|---|---|---:|---:|---:|" + "---:|" * len(h["splits"]) + "---|---:|---:|---:|",
     ]
@@ -930,16 +961,21 @@ def markdown(data: dict[str, Any]) -> str:
             + " | ".join(f"{r['splits'][s]['score']:.3f}" for s in h["splits"])
             + f" | {ret} | {r['success_rate']:.2f} | {_f(r['cpu_minutes'], '.1f')} | {lat} |"
         )
-    lines += ["", "## Targets", "", "| target | cell(s) | measured | 95 % CI | status |",
-              "|---|---|---|---|---|"]
+    lines += [
+        "",
+        "## Targets",
+        "",
+        "| target | cell(s) | measured | 95 % CI | status |",
+        "|---|---|---|---|---|",
+    ]
     for t in data["targets"]:
         cells = t.get("cell") or ", ".join(c or "—" for c in t.get("cells") or []) or "—"
         ci = t.get("ci95")
         ci_s = "—" if not ci else f"[{100 * ci[0]:.1f}, {100 * ci[1]:.1f}] %"
-        meas = t.get("measured_pct") or (t["measured"] if isinstance(t["measured"], str) else
-                                         _f(t["measured"], ".3f"))
-        status = {"met": "met", "missed": "**missed**", "missing": "missing (no row)"}[
-            t["status"]]
+        meas = t.get("measured_pct") or (
+            t["measured"] if isinstance(t["measured"], str) else _f(t["measured"], ".3f")
+        )
+        status = {"met": "met", "missed": "**missed**", "missing": "missing (no row)"}[t["status"]]
         if "gap_pct_points" in t and t["status"] == "missed":
             status += f" by {-t['gap_pct_points']:.1f} points"
         if t.get("broken"):
@@ -952,8 +988,11 @@ def markdown(data: dict[str, Any]) -> str:
             "## Teacher samplers (`" + ts["file"] + "`)",
             "",
             f"Command: `{ts['command']}`; teacher step {ts['teacher_step']}"
-            + ("" if ts.get("same_teacher_step_as_table", True) else
-               " (**not the table's teacher step**)")
+            + (
+                ""
+                if ts.get("same_teacher_step_as_table", True)
+                else " (**not the table's teacher step**)"
+            )
             + ", "
             f"{ts['n_states']} test states; 'vs DDPM-100' is paired with the audit's own "
             "DDPM-100 row on the seeds both measured.",
@@ -1043,13 +1082,23 @@ def rescore(
     with torch_threads(threads):
         for name, smp, t in plan:
             res = {
-                s: evaluate_cached(name, s, smp, t, st, seeds, None if cache is None
-                                   else Path(cache), max_steps)
+                s: evaluate_cached(
+                    name, s, smp, t, st, seeds, None if cache is None else Path(cache), max_steps
+                )
                 for s, st in states.items()
             }
             out["cells"][name] = {
-                s: {k: v[k] for k in ("score", "std_over_seeds", "success", "n_states",
-                                      "per_seed_mean", "per_seed_scores")}
+                s: {
+                    k: v[k]
+                    for k in (
+                        "score",
+                        "std_over_seeds",
+                        "success",
+                        "n_states",
+                        "per_seed_mean",
+                        "per_seed_scores",
+                    )
+                }
                 for s, v in res.items()
             }
     return out
@@ -1080,8 +1129,9 @@ def _validate(p: argparse.ArgumentParser, a: argparse.Namespace) -> None:
     if not a.states_file.is_file():
         p.error(f"--states-file: no such file: {a.states_file}")
     if not (a.teacher / "config.json").is_file() or not (a.teacher / "model.safetensors").is_file():
-        p.error(f"--teacher: not a teacher checkpoint (config.json + model.safetensors): "
-                f"{a.teacher}")
+        p.error(
+            f"--teacher: not a teacher checkpoint (config.json + model.safetensors): {a.teacher}"
+        )
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -1106,8 +1156,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             a.teacher = a.model  # a teacher is its own normaliser's source
         _validate(p, a)
         torch.set_num_threads(a.threads)
-        res = rescore(a.model, a.splits, a.seeds, a.nfe, a.sampler, a.teacher, a.states_file,
-                      a.states, a.threads, a.max_steps, a.cache)
+        res = rescore(
+            a.model,
+            a.splits,
+            a.seeds,
+            a.nfe,
+            a.sampler,
+            a.teacher,
+            a.states_file,
+            a.states,
+            a.threads,
+            a.max_steps,
+            a.cache,
+        )
         res["command"] = command
         print(json.dumps(res, indent=2))
         return res
@@ -1130,8 +1191,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     _validate(p, a)
     torch.set_num_threads(a.threads)
     data = score_table(
-        a.students, a.teacher, a.splits, a.seeds, a.out, a.cache, a.states_file, a.states,
-        a.threads, not a.no_latency, a.max_steps, a.teacher_samplers, command,
+        a.students,
+        a.teacher,
+        a.splits,
+        a.seeds,
+        a.out,
+        a.cache,
+        a.states_file,
+        a.states,
+        a.threads,
+        not a.no_latency,
+        a.max_steps,
+        a.teacher_samplers,
+        command,
     )
     print(f"wrote {a.out / 'pusht_table2.json'} and .md ({len(data['rows'])} rows)")
     return data

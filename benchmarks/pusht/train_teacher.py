@@ -92,6 +92,10 @@ class Data:
     val: SequenceSampler | None
     n_obs_steps: int
 
+    def __len__(self) -> int:
+        """Training windows (what :func:`policyprune.distill.bank.build_bank` iterates)."""
+        return len(self.train)
+
     def batch(self, index: np.ndarray, split: str = "train") -> dict[str, Any]:
         """``{"action": (B, T, 2), "cond": {"cond": (B, To, 20)}}`` tensors."""
         sampler = self.train if split == "train" else self.val

@@ -52,7 +52,7 @@ Example:
     >>> opt = torch.optim.Adam(d.student.parameters(), 1e-4)
     >>> d.loss(bank).backward(); opt.step()
     >>> d.sampler().positions, d.sampler().sample({"cond": torch.randn(3, 2, 4)}).shape
-    ([100, 50], torch.Size([3, 8, 2]))
+    ([95, 45], torch.Size([3, 8, 2]))
 """
 
 from __future__ import annotations
@@ -84,6 +84,25 @@ MODES = ("rollout", "teacher_forced")
 SEED_MULTIPLIERS = (0x9FB21C651E98DF25, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9)
 
 
+def default_positions(grid: list[int], nfe: int, schedule: Schedule) -> list[int]:
+    """The student's default positions on the teacher's ``grid`` (largest first): every
+    ``len(grid) // nfe``-th point from the grid's second. At the first point of a cosine DDPM
+    schedule ``sqrt(abar)`` is ~5e-4, so an epsilon network's x0 estimate there is clamp noise
+    and its gradient is ~2000x amplified; one grid step later it is well conditioned (on Push-T
+    it gave the lower endpoint error from the first update on; docs/method.md). Grids too
+    coarse for that fall back to ``schedule.sampling_positions(nfe)``.
+
+    >>> s = DiscreteSchedule.make(100)
+    >>> grid = s.sampling_positions(20)
+    >>> default_positions(grid, 4, s), default_positions(grid, 2, s), default_positions(grid, 1, s)
+    ([95, 70, 45, 20], [95, 45], [95])
+    """
+    step = len(grid) // nfe if nfe <= len(grid) else 0
+    if step == 0 or 1 + (nfe - 1) * step >= len(grid):
+        return list(schedule.sampling_positions(nfe, 1))
+    return [grid[1 + i * step] for i in range(nfe)]
+
+
 @dataclass(frozen=True)
 class TrajectoryConfig:
     """Hyper-parameters of trajectory distillation (validated on construction).
@@ -91,8 +110,8 @@ class TrajectoryConfig:
     Args:
         nfe: student steps (network calls per sample).
         positions: the student's positions, largest first (``nfe`` of them, each on the
-            teacher's grid); ``None``: ``schedule.sampling_positions(nfe)`` (100, 75, 50, 25
-            for ``nfe=4`` of 100).
+            teacher's grid); ``None``: :func:`default_positions`, evenly spread from the grid's
+            *second* point (95, 70, 45, 20 for ``nfe=4`` on the default 20-point grid of 100).
         solver: the teacher's deterministic ODE solver (``"dpmpp_2m"`` or ``"ddim"``).
         teacher_nfe: steps of the teacher's solve, evenly spread (its grid:
             ``schedule.sampling_positions(teacher_nfe)``).
@@ -140,7 +159,8 @@ class TrajectoryConfig:
                 )
             if any(b >= a for a, b in zip(self.positions, self.positions[1:])):
                 raise InvalidValue(
-                    "positions", "strictly decreasing positions (largest first)",
+                    "positions",
+                    "strictly decreasing positions (largest first)",
                     repr(self.positions),
                 )
         if self.solver in STOCHASTIC:
@@ -169,16 +189,16 @@ class TrajectoryConfig:
     def resolve(self, schedule: Schedule) -> TrajectoryConfig:
         """A copy with ``positions`` filled in; checks that they lie on the teacher's grid.
 
-        >>> TrajectoryConfig(nfe=3).resolve(DiscreteSchedule.make(100))
+        >>> TrajectoryConfig(nfe=3, positions=(100, 67, 34)).resolve(DiscreteSchedule.make(100))
         Traceback (most recent call last):
         ...
         policyprune.errors.InvalidValue: positions: expected positions on the teacher's grid \
 (teacher_nfe=20: 100, 95, ..., 5), got (100, 67, 34)
         """
         positions = self.positions
-        if positions is None:
-            positions = tuple(schedule.sampling_positions(self.nfe, 1))
         grid = self.grid(schedule)
+        if positions is None:
+            positions = tuple(default_positions(grid, self.nfe, schedule))
         if any(p not in grid for p in positions):
             shown = ", ".join(map(str, grid[:2])) + (f", ..., {grid[-1]}" if len(grid) > 2 else "")
             raise InvalidValue(
@@ -248,14 +268,17 @@ class TrajectoryDistiller:
     ) -> None:
         if isinstance(adapter, (TrajectoryConfig, DistillConfig, DistributionMatchingConfig)):
             raise InvalidType(
-                "adapter", "an Adapter or None (pass the config as config=...)",
+                "adapter",
+                "an Adapter or None (pass the config as config=...)",
                 type(adapter).__name__,
             )
         config = TrajectoryConfig() if config is None else config
         check_type("config", config, TrajectoryConfig, "a TrajectoryConfig")
         if not isinstance(schedule, DiscreteSchedule):
             raise InvalidType(
-                "schedule", "a DiscreteSchedule", type(schedule).__name__,
+                "schedule",
+                "a DiscreteSchedule",
+                type(schedule).__name__,
                 "trajectory distillation steps the student with DDIM (discrete DDPM schedules "
                 "only for now; EDM / flow teachers: ConsistencyDistiller)",
             )
@@ -263,7 +286,8 @@ class TrajectoryDistiller:
         check_type("student", student, nn.Module, "an nn.Module")
         if student is teacher:
             raise InvalidValue(
-                "student", "a separate copy of the teacher (copy.deepcopy(teacher))",
+                "student",
+                "a separate copy of the teacher (copy.deepcopy(teacher))",
                 "the teacher itself",
             )
         if world_size() > 1 and not isinstance(student, nn.parallel.DistributedDataParallel):
@@ -307,8 +331,10 @@ class TrajectoryDistiller:
         prepared = self.adapter.prepare_condition(net, cond)
 
         def denoise(x: Tensor, n: Any) -> Tensor:
-            t = self.schedule.t_model(n, device=x.device) if isinstance(n, Tensor) else (
-                x.new_full((x.shape[0],), self.schedule.t_value(n), dtype=torch.long)
+            t = (
+                self.schedule.t_model(n, device=x.device)
+                if isinstance(n, Tensor)
+                else (x.new_full((x.shape[0],), self.schedule.t_value(n), dtype=torch.long))
             )
             out = self.adapter.denoise_prepared(net, x, t, prepared)
             return check_denoiser_output(x, out, who)  # (B, *A)
@@ -318,7 +344,10 @@ class TrajectoryDistiller:
     def sampler(self) -> DDIMSampler:
         """The student's deterministic DDIM sampler at its positions (exportable)."""
         return DDIMSampler(
-            self.student, self.adapter, self.schedule, self.config.nfe,
+            self.student,
+            self.adapter,
+            self.schedule,
+            self.config.nfe,
             clipped_eps=self.config.clipped_eps,
             positions=list(self.config.positions),  # type: ignore[arg-type]
         )
@@ -402,7 +431,11 @@ class TrajectoryDistiller:
             return total
         # the sampler's own start: the noise scaled for its first position (which need not be
         # the grid's first: the endpoint target is a function of the noise either way)
-        x = batch["noise"] * self.schedule.init_noise_scale(pos[0]) if "noise" in batch else traj[:, 0]
+        x = (
+            batch["noise"] * self.schedule.init_noise_scale(pos[0])
+            if "noise" in batch
+            else traj[:, 0]
+        )
         steps: list[Tensor] = []
         for i in range(len(idx) - 1):
             x, c = self._student_step(x, pos[i], pos[i + 1], denoise)
@@ -469,4 +502,4 @@ def _check_batch(batch: Any) -> tuple[Tensor, Conditioning]:
     return x0, cond
 
 
-__all__ = ["MODES", "TrajectoryConfig", "TrajectoryDistiller"]
+__all__ = ["MODES", "TrajectoryConfig", "TrajectoryDistiller", "default_positions"]

@@ -1,0 +1,229 @@
+"""``policyprune compress`` on an upstream-layout Diffusion Policy checkpoint (#19 item 3).
+
+The checkpoint is written in the exact upstream layout (tests/test_dp_checkpoint.py's builder:
+dill-pickled OmegaConf config, EMA weights, LinearNormalizer state), plus the Push-T low-dim
+``task.dataset`` section; the demonstrations are a zarr replay buffer in Diffusion Policy's
+layout. A tiny budget keeps the run to seconds; what is checked is that every artefact is there,
+loads, and is right: the student loads from its folder alone, the ONNX graph matches torch to
+1e-4, the report is finite, a resumed run equals an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import zarr
+from omegaconf import OmegaConf
+from test_dp_checkpoint import ACTION_DIM, workspace_cfg, write_checkpoint
+
+import policyprune as pp
+from policyprune.cli import main
+
+TINY = [
+    "--scheme",
+    "1:2",
+    "--nfe",
+    "2",
+    "--prune-steps",
+    "3",
+    "--finetune-steps",
+    "2",
+    "--distill-steps",
+    "3",
+    "--batch-size",
+    "8",
+    "--bank-passes",
+    "1",
+    "--threads",
+    "1",
+]
+
+
+def _checkpoint(path, dataset=True):
+    cfg = workspace_cfg()
+    if dataset:
+        cfg.task = OmegaConf.create(
+            {
+                "dataset": {
+                    "_target_": "diffusion_policy.dataset.pusht_dataset.PushTLowdimDataset",
+                    "zarr_path": "data/pusht/pusht_cchi_v7_replay.zarr",
+                    "horizon": 8,
+                    "obs_key": "keypoint",
+                    "state_key": "state",
+                    "action_key": "action",
+                    "val_ratio": 0.2,
+                    "seed": 42,
+                }
+            }
+        )
+    write_checkpoint(path, cfg=cfg)
+    return path
+
+
+def _zarr(path, episodes=6, length=30):
+    """Push-T-like demonstrations: keypoint (N, 3) + state (N, 5) -> obs 3 + 2 = 5 numbers."""
+    g = np.random.default_rng(0)
+    n = episodes * length
+    root = zarr.open(str(path), mode="w")
+    root.create_dataset("data/keypoint", data=g.normal(size=(n, 3)).astype(np.float32))
+    root.create_dataset("data/state", data=g.normal(size=(n, 5)).astype(np.float32))
+    root.create_dataset("data/action", data=g.normal(size=(n, ACTION_DIM)).astype(np.float32))
+    root.create_dataset("meta/episode_ends", data=np.arange(1, episodes + 1) * length)
+    return path
+
+
+@pytest.fixture
+def inputs(tmp_path):
+    return _checkpoint(tmp_path / "latest.ckpt"), _zarr(tmp_path / "demo.zarr")
+
+
+def _student_state(out):
+    from safetensors.torch import load_file
+
+    return load_file(str(out / "student" / "model.safetensors"))
+
+
+def test_compress_a_checkpoint_end_to_end(inputs, tmp_path, capsys):
+    ckpt, data = inputs
+    out = tmp_path / "student-run"
+    assert main(["compress", str(ckpt), "--data", str(data), "--out", str(out), *TINY]) == 0
+    printed = capsys.readouterr().out
+    assert "student:" in printed and "fidelity" in printed
+
+    # the student loads from its folder alone, at the cut depth, with its saved sampler
+    model, result = pp.load_pruned(out / "student")
+    assert result.kept["decoder"] and len(result.kept["decoder"]) == 1
+    meta = pp.read_prune_meta(out / "student")
+    assert meta.sampler["kind"] == "ddim" and meta.sampler["positions"] == [95, 45]
+
+    # the ONNX graph is the student's sampler: parity on fresh inputs
+    import onnxruntime as ort
+
+    from policyprune.sampling import DDIMSampler
+
+    sess = ort.InferenceSession(str(out / "student.onnx"), providers=["CPUExecutionProvider"])
+    names = [i.name for i in sess.get_inputs()]
+    g = torch.Generator().manual_seed(5)
+    cond = torch.randn(3, 2, 5, generator=g)
+    noise = torch.randn(3, 8, ACTION_DIM, generator=g)
+    feeds = {n: (cond if n != "noise" else noise).numpy() for n in names}
+    (got,) = sess.run(None, feeds)
+    sampler = DDIMSampler(
+        model.eval(), pp.get_adapter(model), meta.schedule, 2, clipped_eps=True, positions=[95, 45]
+    )
+    with torch.no_grad():
+        want = sampler(noise, {"cond": cond})
+    assert np.abs(got - want.numpy()).max() <= 1e-4
+
+    # the report: finite numbers of held-out windows; the plan says what ran
+    fid = json.loads((out / "report" / "fidelity.json").read_text())
+    assert fid["windows"] >= 1 and np.isfinite(fid["mse_student_vs_teacher"])
+    assert fid["mse_student_vs_teacher"] > 0  # a 3-step student is not the teacher
+    assert (out / "report" / "fidelity.md").is_file()
+    plan = json.loads((out / "plan.json").read_text())
+    assert (plan["prune_steps"], plan["finetune_steps"], plan["distill_steps"]) == (3, 2, 3)
+    summary = json.loads((out / "compress.json").read_text())
+    assert summary["onnx"] == "student.onnx" and summary["kept"] == result.kept
+
+    # rerunning the finished folder changes nothing
+    before = _student_state(out)
+    assert main(["compress", str(ckpt), "--data", str(data), "--out", str(out), *TINY]) == 0
+    after = _student_state(out)
+    assert all(torch.equal(before[k], after[k]) for k in before)
+
+
+def test_an_interrupted_run_resumes_to_the_uninterrupted_student(inputs, tmp_path, monkeypatch):
+    from policyprune.compress import pipeline
+
+    ckpt, data = inputs
+    args = ["--data", str(data), *TINY, "--no-onnx"]
+    assert main(["compress", str(ckpt), "--out", str(tmp_path / "a"), *args]) == 0
+
+    real = pipeline.compress
+
+    def stop_after_pruning(*a, **kw):
+        log = kw["log"]
+
+        def interrupting(msg):
+            log(msg)
+            if msg.startswith("pruned:"):
+                raise KeyboardInterrupt
+
+        kw["log"] = interrupting
+        return real(*a, **kw)
+
+    monkeypatch.setattr(pipeline, "compress", stop_after_pruning)
+    import policyprune.compress.command as command
+
+    monkeypatch.setattr(command, "compress", stop_after_pruning, raising=False)
+    assert main(["compress", str(ckpt), "--out", str(tmp_path / "b"), *args]) == 130
+    assert (tmp_path / "b" / "pruned").is_dir() and not (tmp_path / "b" / "student").exists()
+    monkeypatch.undo()
+    assert main(["compress", str(ckpt), "--out", str(tmp_path / "b"), *args]) == 0
+    a, b = _student_state(tmp_path / "a"), _student_state(tmp_path / "b")
+    assert sorted(a) == sorted(b) and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_bad_input_is_named(inputs, tmp_path, capsys):
+    ckpt, data = inputs
+    # an observation recipe that does not give the policy's 5 numbers per frame
+    code = main(
+        [
+            "compress",
+            str(ckpt),
+            "--data",
+            str(data),
+            "--out",
+            str(tmp_path / "o"),
+            "--obs-keys",
+            "keypoint",
+            *TINY,
+        ]
+    )
+    err = capsys.readouterr().err
+    assert code == 2 and "obs_keys" in err and "5" in err
+    # a key the buffer does not have
+    code = main(
+        [
+            "compress",
+            str(ckpt),
+            "--data",
+            str(data),
+            "--out",
+            str(tmp_path / "o2"),
+            "--obs-keys",
+            "pixels",
+            *TINY,
+        ]
+    )
+    assert code == 2
+    # a checkpoint without a known dataset needs --obs-keys
+    bare = _checkpoint(tmp_path / "bare.ckpt", dataset=False)
+    code = main(["compress", str(bare), "--data", str(data), "--out", str(tmp_path / "o3"), *TINY])
+    err = capsys.readouterr().err
+    assert code == 2 and "--obs-keys" in err
+    # another config on a started folder is refused, naming the fields
+    out = tmp_path / "o4"
+    assert (
+        main(["compress", str(ckpt), "--data", str(data), "--out", str(out), *TINY, "--no-onnx"])
+        == 0
+    )
+    code = main(
+        [
+            "compress",
+            str(ckpt),
+            "--data",
+            str(data),
+            "--out",
+            str(out),
+            *TINY,
+            "--no-onnx",
+            "--seed",
+            "3",
+        ]
+    )
+    err = capsys.readouterr().err
+    assert code == 2 and "seed" in err
