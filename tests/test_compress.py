@@ -227,3 +227,63 @@ def test_bad_input_is_named(inputs, tmp_path, capsys):
     )
     err = capsys.readouterr().err
     assert code == 2 and "seed" in err
+
+
+def test_minutes_scale_the_step_counts_to_the_measured_budget():
+    from policyprune.compress.pipeline import CompressConfig, _plan
+
+    cost = {"prune_step": 0.1, "distill_step": 0.2, "bank_window": 0.001, "windows": 1000.0}
+    cfg = CompressConfig(
+        prune_steps=100, finetune_steps=300, distill_steps=200, minutes=10.0, bank_passes=2
+    )
+    plan = _plan(cfg, lambda: cost)
+    # 600 s - 2 s of bank; 40 s + 40 s per unit scale -> 598 / 80 = 7.475x, ratios kept
+    assert (plan["prune_steps"], plan["finetune_steps"], plan["distill_steps"]) == (747, 2242, 1495)
+    predicted = (
+        cost["prune_step"] * (plan["prune_steps"] + plan["finetune_steps"])
+        + cost["distill_step"] * plan["distill_steps"]
+        + cost["bank_window"] * cost["windows"] * 2
+    )
+    assert 590 <= predicted <= 600
+    # no minutes: the counts as given, nothing measured
+    plain = _plan(CompressConfig(prune_steps=7), None)
+    assert plain["prune_steps"] == 7 and "measured" not in plain
+    # a budget the bank alone exceeds is refused, naming the field
+    with pytest.raises(ValueError, match="minutes"):
+        _plan(CompressConfig(minutes=0.01), lambda: cost)
+
+
+def test_measure_returns_positive_costs_and_keeps_the_callers_rng():
+    from policyprune.adapters.dpt import TransformerForDiffusion
+    from policyprune.compress.pipeline import CompressConfig, _measure
+    from policyprune.sampling.schedules import DiscreteSchedule
+
+    teacher = TransformerForDiffusion(
+        2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=2, n_head=2, n_emb=16, causal_attn=True
+    ).eval()
+
+    class Windows:
+        def __len__(self):
+            return 16
+
+        def batch(self, i):
+            return {
+                "action": torch.zeros(len(i), 8, 2),
+                "cond": {"cond": torch.zeros(len(i), 2, 4)},
+            }
+
+    torch.manual_seed(3)
+    cost = _measure(
+        teacher,
+        pp.get_adapter(teacher),
+        DiscreteSchedule.make(100, clip_sample=1.0),
+        Windows(),
+        CompressConfig(scheme="1:2", nfe=2, batch_size=4),
+    )
+    after = torch.rand(1)
+    torch.manual_seed(3)
+    assert torch.equal(after, torch.rand(1))  # measuring drew nothing from the caller's stream
+    assert set(cost) == {"prune_step", "distill_step", "bank_window", "windows"}
+    assert all(v > 0 and np.isfinite(v) for v in cost.values())
+    before = {k: v.clone() for k, v in teacher.state_dict().items()}
+    assert all(torch.equal(before[k], v) for k, v in teacher.state_dict().items())

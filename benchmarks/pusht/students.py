@@ -25,7 +25,8 @@ Usage:
 
 Example:
     >>> sorted(RECIPES)
-    ['cd-ode', 'cd-ode-online', 'cd-today', 'dmd-1', 'dmd-2', 'traj-1', 'traj-2', 'traj-4']
+    ['cd-ode', 'cd-ode-online', 'cd-today', 'dmd-1', 'dmd-2', 'traj-1', 'traj-1-ema', 'traj-2', \
+'traj-2-ema', 'traj-4', 'traj-4-ema']
     >>> student_name("2:8", "learned", "cd-ode", 1)
     '2-8-learned-cd-ode@seed1'
 """
@@ -36,6 +37,7 @@ import argparse
 import copy
 import dataclasses
 import json
+import math
 import shlex
 import sys
 import time
@@ -72,7 +74,7 @@ from .compress import (
 )
 from .env_runner import evaluate
 from .obs import load_lowdim
-from .policy import ChunkPolicy, load_checkpoint, write_json
+from .policy import ChunkPolicy, ema_update, load_checkpoint, write_json
 from .train_teacher import DEFAULT_DATA, TrainConfig, make_data
 
 HERE = Path(__file__).resolve().parent
@@ -92,6 +94,10 @@ class Recipe:
     lr: float = 1e-3
     nfes: tuple[int, ...] = (4, 1)
     warmup_steps: int = 500  # x0 warm-up (consistency only; counted in the steps)
+    #: trajectory recipes: an EMA of the student's weights (the saved and scored model) and a
+    #: cosine learning-rate decay to 0 over the steps
+    ema: float | None = None
+    cosine: bool = False
 
 
 RECIPES: dict[str, Recipe] = {
@@ -126,6 +132,22 @@ RECIPES: dict[str, Recipe] = {
     "traj-4": Recipe("traj", {"nfe": 4, "positions": [95, 70, 45, 20]}, lr=3e-4, nfes=(4,)),
     "traj-2": Recipe("traj", {"nfe": 2, "positions": [95, 45]}, lr=3e-4, nfes=(2,)),
     "traj-1": Recipe("traj", {"nfe": 1, "positions": [95]}, lr=3e-4, nfes=(1,)),
+    # the same with an EMA of the weights (0.999) and a cosine lr decay: the constant-lr
+    # student's curve swung 0.515 -> 0.343 between two points (D4, 10 curve states)
+    "traj-4-ema": Recipe(
+        "traj",
+        {"nfe": 4, "positions": [95, 70, 45, 20]},
+        lr=3e-4,
+        nfes=(4,),
+        ema=0.999,
+        cosine=True,
+    ),
+    "traj-2-ema": Recipe(
+        "traj", {"nfe": 2, "positions": [95, 45]}, lr=3e-4, nfes=(2,), ema=0.999, cosine=True
+    ),
+    "traj-1-ema": Recipe(
+        "traj", {"nfe": 1, "positions": [95]}, lr=3e-4, nfes=(1,), ema=0.999, cosine=True
+    ),
     # the same, one step
     "dmd-1": Recipe(
         "dmd", {"nfe": 1, "anchor_weight": 0.5, "anchor": "teacher"}, lr=3e-5, nfes=(1,)
@@ -411,6 +433,8 @@ class Students:
         )
         student = copy.deepcopy(stage).requires_grad_(True).train()
         torch.manual_seed(seed + 2)
+        lr_scheduler: Any = None
+        averaged: nn.Module | None = None
         if cand.kind == "cd":
             dcfg = DistillConfig(
                 total_steps=steps, warmup_steps=cand.warmup_steps, seed=seed, **cand.config
@@ -433,11 +457,18 @@ class Students:
             opt = torch.optim.AdamW(
                 student.parameters(), lr=cand.lr, betas=(0.9, 0.95), weight_decay=1e-3
             )
-            after = []
             bank = self.bank(d, BANK_PASSES)
+            averaged = copy.deepcopy(student).requires_grad_(False) if cand.ema else None
+            after = (
+                [lambda _: ema_update(averaged, student, cand.ema)] if averaged is not None else []
+            )
+            if cand.cosine:
+                lr_scheduler = torch.optim.lr_scheduler.LambdaLR(
+                    opt, lambda k: 0.5 * (1.0 + math.cos(math.pi * min(k / steps, 1.0)))
+                )
 
             def final() -> tuple[nn.Module, dict[str, Any]]:
-                return d.student, d.config.to_dict()
+                return (averaged if averaged is not None else d.student), d.config.to_dict()
         else:
             d = DistributionMatchingDistiller(
                 self.teacher,
@@ -485,9 +516,10 @@ class Students:
             batches,
             opt,
             steps,
+            lr_scheduler=lr_scheduler,
             after_step=after,
             callbacks=[point],
-            state={"distiller": d},
+            state={"distiller": d, **({"ema": averaged} if averaged is not None else {})},
             checkpoint=out_dir / "ckpt",
             checkpoint_every=curve_every,
             resume=True,
@@ -507,6 +539,8 @@ class Students:
                 "config": config,
                 "recipe_fields": cand.config,
                 "lr": cand.lr,
+                "ema": cand.ema,
+                "lr_schedule": "cosine" if cand.cosine else "constant",
                 "nfes": nfes,
                 "steps": steps,
                 "threads": self.threads,
