@@ -678,3 +678,75 @@ def load_checkpoint(path: str | os.PathLike, ema: bool = True) -> DiffusionPolic
 
 #: ``policyprune.load_diffusion_policy`` (a lazy alias).
 load_diffusion_policy = load_checkpoint
+
+
+# ---- policyprune compress ------------------------------------------------------------------------
+def compress_source(path: Path, data: Path, obs_keys: str | None = None) -> Any:
+    """A workspace checkpoint + its zarr replay buffer as a :class:`policyprune.compress.sources.
+    Source`: EMA weights, schedule, windows cut with the workspace's observation recipe
+    (``obs_keys`` overrides it), normalised by the checkpoint's own normaliser, split by
+    episode as the workspace's dataset did (``val_ratio``, ``seed``)."""
+    from policyprune.compress.sources import Source
+    from policyprune.compress.windows import Windows, parse_obs_keys
+    from policyprune.data import ReplayBuffer, episode_split
+
+    ckpt = load_checkpoint(path)
+    hints = ckpt.dataset_hints()
+    obs_text = obs_keys or hints["obs_keys"]
+    if obs_text is None:
+        raise InvalidValue(
+            "--obs-keys",
+            "the observation recipe (the checkpoint's dataset class "
+            f"{hints['dataset_class']!r} does not say it)",
+            "nothing",
+        )
+    keys = parse_obs_keys(obs_text)
+    try:
+        # the data layer reports a malformed store with plain ValueErrors: bad input here
+        buf = ReplayBuffer.load(data, keys=sorted({k.key for k in keys} | {hints["action_key"]}))
+        train_eps, val_eps = episode_split(buf.n_episodes, hints["val_ratio"], hints["split_seed"])
+        common: dict[str, Any] = dict(
+            horizon=ckpt.meta.horizon,
+            n_obs_steps=ckpt.meta.n_obs_steps,
+            n_action_steps=ckpt.meta.n_action_steps,
+            normalize=ckpt.normalizer.normalize,
+            action_key=hints["action_key"],
+            obs_dim=ckpt.model_kwargs.get("cond_dim"),
+        )
+        windows = Windows(buf, keys, episodes=train_eps, **common)
+        val = Windows(buf, keys, episodes=val_eps if len(val_eps) else train_eps, **common)
+    except InvalidValue:
+        raise
+    except ValueError as err:
+        raise InvalidValue(
+            "--data", "a Diffusion Policy replay buffer for this policy", f"{data}: {err}"
+        ) from None
+    kw = ckpt.model_kwargs
+    return Source(
+        teacher=ckpt.denoiser,
+        schedule=ckpt.schedule,
+        windows=windows,
+        val_windows=val,
+        unnormalize_action=ckpt.normalizer.unnormalize_action,
+        description=(
+            f"{ckpt.meta.model_class} ({kw.get('n_layer')} layers, {ckpt.meta.weights} weights), "
+            f"{ckpt.schedule!r}; {len(windows)} training / {len(val)} held-out windows "
+            f"({len(train_eps)} / {len(val_eps)} episodes), obs = {obs_text}"
+        ),
+    )
+
+
+def _register() -> None:
+    from policyprune.compress.sources import Reader, register_reader
+
+    register_reader(
+        Reader(
+            "diffusion-policy-workspace",
+            "a Diffusion Policy workspace .ckpt",
+            lambda p: p.suffix == ".ckpt",
+            compress_source,
+        )
+    )
+
+
+_register()

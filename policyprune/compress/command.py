@@ -1,10 +1,11 @@
 """``policyprune compress``: a Diffusion Policy checkpoint -> a deployed few-step student.
 
 ``policyprune compress latest.ckpt --data pusht.zarr --scheme 4:8 --nfe 4 --minutes 60
---out student/`` reads the workspace checkpoint safely (:func:`policyprune.load_diffusion_policy`:
-EMA weights, schedule, normaliser), cuts Diffusion Policy windows from the zarr replay buffer with
-the checkpoint's own observation recipe and normaliser, and runs
-:func:`policyprune.compress.compress`. Rerun the same command to resume a killed run.
+--out student/`` hands the checkpoint to the reader a family registered for it
+(:mod:`policyprune.compress.sources`; DP-T: the workspace's EMA weights, schedule, normaliser
+and observation recipe, read without running pickled code), cuts the windows from the zarr
+replay buffer, and runs :func:`policyprune.compress.compress`. Rerun the same command to resume
+a killed run.
 
 Building the parser imports no torch (the CLI's rule); the work happens in :func:`run_compress`.
 """
@@ -68,55 +69,16 @@ def add_compress(sub: Any) -> None:
 
 
 def run_compress(args: argparse.Namespace) -> int:
-    """Load, build windows, compress, print where everything went."""
+    """Read the checkpoint (a registered reader: :mod:`.sources`), compress, print where
+    everything went."""
     import torch
 
-    from ..cli import CLIError
-    from ..data import ReplayBuffer, episode_split
-    from ..errors import InvalidValue, ValidationError
     from .pipeline import CompressConfig, compress
-    from .windows import Windows, parse_obs_keys
+    from .sources import read_source
 
     if args.threads is not None:
         torch.set_num_threads(args.threads)
-    from ..adapters.dpt.checkpoint import load_checkpoint
-
-    ckpt = load_checkpoint(args.checkpoint)
-    hints = ckpt.dataset_hints()
-    obs_text = args.obs_keys or hints["obs_keys"]
-    if obs_text is None:
-        raise InvalidValue(
-            "--obs-keys",
-            "the observation recipe (the checkpoint's dataset class "
-            f"{hints['dataset_class']!r} does not say it)",
-            "nothing",
-        )
-    obs_keys = parse_obs_keys(obs_text)
-    keys = sorted({k.key for k in obs_keys} | {hints["action_key"]})
-    try:
-        # the data layer says what is wrong with a store in plain ValueErrors: bad input here
-        buf = ReplayBuffer.load(args.data, keys=keys)
-        train_eps, val_eps = episode_split(buf.n_episodes, hints["val_ratio"], hints["split_seed"])
-    except ValidationError:
-        raise
-    except ValueError as err:
-        raise CLIError(f"--data {args.data}: {err}") from None
-    meta, kwargs = ckpt.meta, ckpt.model_kwargs
-    common = dict(
-        horizon=meta.horizon,
-        n_obs_steps=meta.n_obs_steps,
-        n_action_steps=meta.n_action_steps,
-        normalize=ckpt.normalizer.normalize,
-        action_key=hints["action_key"],
-        obs_dim=kwargs.get("cond_dim"),
-    )
-    try:
-        windows = Windows(buf, obs_keys, episodes=train_eps, **common)
-        val = Windows(buf, obs_keys, episodes=val_eps if len(val_eps) else train_eps, **common)
-    except ValidationError:
-        raise
-    except ValueError as err:  # the sequence sampler's (e.g. episodes shorter than a window)
-        raise CLIError(f"--data {args.data}: {err}") from None
+    source = read_source(args.checkpoint, args.data, args.obs_keys)
     config = CompressConfig(
         scheme=args.scheme,
         nfe=args.nfe,
@@ -128,21 +90,16 @@ def run_compress(args: argparse.Namespace) -> int:
         bank_passes=args.bank_passes,
         seed=args.seed,
     )
-    print(
-        f"teacher: {meta.model_class} ({kwargs.get('n_layer')} layers, {meta.weights} weights), "
-        f"{ckpt.schedule!r}; data: {len(windows)} training / {len(val)} held-out windows "
-        f"({len(train_eps)} / {len(val_eps)} episodes), obs = {obs_text}",
-        flush=True,
-    )
+    print(f"teacher: {source.description}", flush=True)
     result = compress(
-        ckpt.denoiser,
-        ckpt.schedule,
-        windows,
+        source.teacher,
+        source.schedule,
+        source.windows,
         args.out,
         config,
-        val_windows=val,
+        val_windows=source.val_windows,
         export_onnx=not args.no_onnx,
-        unnormalize_action=ckpt.normalizer.unnormalize_action,
+        unnormalize_action=source.unnormalize_action,
         log=lambda m: print(m, flush=True),
         progress=sys.stderr.isatty(),
     )
