@@ -236,6 +236,23 @@ def _spec_of(module: Any, adapter: Any, inputs: Any, label: str, batch: int, **k
         ) from None
 
 
+def checkpoint_spec(path: str, batch: int) -> Any:
+    """The spec of a trained policy's checkpoint file (a Diffusion Policy workspace ``.ckpt``,
+    or any format a family registered, :mod:`policyprune.compress.sources`), sampled as its own
+    schedule's DDPM teacher."""
+    from dataclasses import replace
+
+    from .compress.sources import read_policy
+    from .sampling.registry import TEACHERS, build_sampler
+
+    policy, schedule = read_policy(Path(path))
+    spec = _spec_of(policy, None, None, Path(path).name, batch)
+    kind = TEACHERS[spec.adapter.time_kind][0]
+    sampler = build_sampler(spec.policy, spec.adapter, kind, schedule.num_steps, schedule)
+    notes = [*spec.notes, f"schedule from {Path(path).name}"]
+    return replace(spec, sampler=sampler, notes=notes, keep_schedule=True)
+
+
 def is_saved_dir(model: str | None) -> bool:
     """True when ``MODEL`` names a directory (a model written by ``save_pruned``), not a preset.
 
@@ -331,6 +348,8 @@ def resolve_spec(model: str | None, factory: str | None, batch: int) -> Any:
 
     if is_saved_dir(model):
         return pruned_spec(str(model), factory, batch)
+    if model and Path(model).is_file():
+        return checkpoint_spec(str(model), batch)
     if model and factory:
         raise CLIError(
             "give either a preset MODEL or --model package.module:factory, not both "
@@ -396,9 +415,10 @@ def _model_args(p: argparse.ArgumentParser) -> None:
         "model",
         nargs="?",
         metavar="MODEL",
-        help=f"a preset name (default {DEFAULT_MODEL}; see --list-models), or a directory "
+        help=f"a preset name (default {DEFAULT_MODEL}; see --list-models), a directory "
         "written by save_pruned (give --model to build its unpruned architecture when its "
-        "prune.json does not describe it)",
+        "prune.json does not describe it), or a trained policy's checkpoint file (a Diffusion "
+        "Policy workspace .ckpt)",
     )
     p.add_argument(
         "--model",

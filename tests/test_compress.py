@@ -42,8 +42,9 @@ TINY = [
 ]
 
 
-def _checkpoint(path, dataset=True):
+def _checkpoint(path, dataset=True, timesteps=100):
     cfg = workspace_cfg()
+    cfg.policy.noise_scheduler.num_train_timesteps = timesteps
     if dataset:
         cfg.task = OmegaConf.create(
             {
@@ -287,3 +288,20 @@ def test_measure_returns_positive_costs_and_keeps_the_callers_rng():
     assert all(v > 0 and np.isfinite(v) for v in cost.values())
     before = {k: v.clone() for k, v in teacher.state_dict().items()}
     assert all(torch.equal(before[k], v) for k, v in teacher.state_dict().items())
+
+
+def test_analyze_and_export_take_the_checkpoint_file(tmp_path, capsys):
+    ckpt = _checkpoint(tmp_path / "latest.ckpt", timesteps=50)
+    out = tmp_path / "teacher.onnx"
+    assert main(["export", str(ckpt), "--nfe", "2", "--sampler", "ddim", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert out.is_file() and "DDIMSampler, NFE 2" in printed
+    # the checkpoint's own 50-step schedule is baked in, not the 100-step default
+    assert "num_train_timesteps=50" in printed and "positions [50, 25]" in printed
+    assert main(["analyze", str(ckpt), "--backend", "torch", "--repeats", "3"]) == 0
+    assert "latest.ckpt" in capsys.readouterr().out
+    # a file no reader opens: exit 2, naming the readers
+    other = tmp_path / "weights.bin"
+    other.write_bytes(b"x")
+    assert main(["analyze", str(other), "--backend", "torch"]) == 2
+    assert "diffusion-policy-workspace" in capsys.readouterr().err

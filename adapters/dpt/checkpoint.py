@@ -736,6 +736,11 @@ def compress_source(path: Path, data: Path, obs_keys: str | None = None) -> Any:
     )
 
 
+def _policy_only(path: Path) -> tuple[Any, DiscreteSchedule]:
+    ckpt = load_checkpoint(path)
+    return ckpt.denoiser, ckpt.schedule
+
+
 def _register() -> None:
     from policyprune.compress.sources import Reader, register_reader
 
@@ -745,6 +750,7 @@ def _register() -> None:
             "a Diffusion Policy workspace .ckpt",
             lambda p: p.suffix == ".ckpt",
             compress_source,
+            policy=_policy_only,
         )
     )
 

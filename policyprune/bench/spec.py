@@ -39,6 +39,7 @@ from ..inputs import EXAMPLE_INPUTS_HINT, with_example_inputs
 from ..sampling.registry import (
     SAMPLER_CLASSES,
     SAMPLERS,
+    TEACHER_KINDS,
     TEACHERS,
     build_sampler,
     default_schedule,
@@ -107,6 +108,9 @@ class PolicySpec:
     batch: int = 1
     notes: list[str] = field(default_factory=list)
     cond: Conditioning | None = None
+    #: whether :meth:`with_sampler` keeps the sampler's schedule (a schedule read with the
+    #: policy, e.g. from its checkpoint) instead of the adapter's default
+    keep_schedule: bool = False
 
     @classmethod
     def from_policy(
@@ -251,7 +255,10 @@ class PolicySpec:
     def with_sampler(
         self, kind: str | None = None, nfe: int | None = None, name: str | None = None
     ) -> PolicySpec:
-        """The same policy under another sampler / NFE.
+        """The same policy under another sampler / NFE, on the current sampler's schedule when
+        one was chosen for this policy (``keep_schedule``: e.g. a checkpoint's own) and the NFE
+        fits it; otherwise on the adapter's default schedule (a teacher asked for more steps
+        than the default grid gets a grid with that many).
 
         >>> from policyprune.adapters.dpt import TransformerForDiffusion
         >>> spec = PolicySpec.from_policy(TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2,
@@ -259,7 +266,12 @@ class PolicySpec:
         >>> spec.with_sampler("consistency", 4).network_calls
         4
         """
-        smp = build_sampler(self.policy, self.adapter, kind, nfe)
+        schedule = self.sampler.schedule if self.keep_schedule else None
+        if schedule is not None and nfe is not None and nfe > schedule.num_steps:
+            schedule = None
+        if schedule is not None and nfe is None and (kind or "") in TEACHER_KINDS:
+            nfe = schedule.num_steps  # the teacher's whole grid
+        smp = build_sampler(self.policy, self.adapter, kind, nfe, schedule)
         label = name or f"{self.name} [{type(smp).__name__} x{smp.nfe}]"
         return replace(self, name=label, sampler=smp, notes=list(self.notes))
 
@@ -279,7 +291,13 @@ class PolicySpec:
         result = selection_result(policy, scheme, method=method, adapter=self.adapter)
         apply_prune(policy, result, self.adapter)
         policy.eval()
-        smp = build_sampler(policy, self.adapter, _sampler_kind(self.sampler), self.sampler.nfe)
+        smp = build_sampler(
+            policy,
+            self.adapter,
+            _sampler_kind(self.sampler),
+            self.sampler.nfe,
+            self.sampler.schedule if self.keep_schedule else None,
+        )
         kept = ", ".join(f"{g}: {k}" for g, k in result.kept.items())
         note = f"what-if depth {scheme}: kept blocks {kept} ({result.selection} selection)"
         return replace(

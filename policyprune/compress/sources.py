@@ -42,12 +42,14 @@ class Source:
 
 @dataclass(frozen=True)
 class Reader:
-    """``accepts(path)`` -> bool; ``read(path, data, obs_keys)`` -> :class:`Source`."""
+    """``accepts(path)`` -> bool; ``read(path, data, obs_keys)`` -> :class:`Source`;
+    ``policy(path)`` -> ``(network, schedule)`` without data (``analyze`` / ``export``)."""
 
     name: str
     what: str
     accepts: Callable[[Path], bool]
     read: Callable[[Path, Path, str | None], Source]
+    policy: Callable[[Path], tuple[nn.Module, Any]] | None = None
 
 
 _READERS: dict[str, Reader] = {}
@@ -66,16 +68,27 @@ def readers() -> list[Reader]:
     return list(_READERS.values())
 
 
-def read_source(path: Path, data: Path, obs_keys: str | None = None) -> Source:
-    """The first registered reader that accepts ``path`` reads it with ``data``."""
+def _reader(path: Path, need_policy: bool = False) -> Reader:
     found = readers()
     for r in found:
-        if r.accepts(Path(path)):
-            return r.read(Path(path), Path(data), obs_keys)
+        if r.accepts(Path(path)) and (r.policy is not None or not need_policy):
+            return r
     names = ", ".join(f"{r.name}: {r.what}" for r in found) or "none registered"
     raise InvalidValue(
         "checkpoint", f"a file one of the registered readers opens ({names})", repr(str(path))
     )
 
 
-__all__ = ["Reader", "Source", "read_source", "readers", "register_reader"]
+def read_policy(path: Path) -> tuple[nn.Module, Any]:
+    """``(network, schedule)`` of a checkpoint file, through the reader that accepts it."""
+    reader = _reader(Path(path), need_policy=True)
+    assert reader.policy is not None
+    return reader.policy(Path(path))
+
+
+def read_source(path: Path, data: Path, obs_keys: str | None = None) -> Source:
+    """The first registered reader that accepts ``path`` reads it with ``data``."""
+    return _reader(Path(path)).read(Path(path), Path(data), obs_keys)
+
+
+__all__ = ["Reader", "Source", "read_policy", "read_source", "readers", "register_reader"]
