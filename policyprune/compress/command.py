@@ -30,7 +30,8 @@ def add_compress(sub: Any) -> None:
     p = sub.add_parser(
         "compress",
         help="a Diffusion Policy checkpoint -> pruned, distilled, exported student",
-        description=__doc__.splitlines()[0],
+        description="Prune, distil and export a trained policy checkpoint; every stage "
+        "resumes when the command is rerun on the same --out.",
     )
     p.add_argument(
         "checkpoint", type=Path, help="a Diffusion Policy workspace .ckpt (low-dim DP-T)"
@@ -51,18 +52,29 @@ def add_compress(sub: Any) -> None:
         default=None,
         help="scale the step counts to about this many minutes here (measured at the start)",
     )
-    p.add_argument("--prune-steps", type=_positive_int, default=1000)
-    p.add_argument("--finetune-steps", type=_nonneg_int, default=6500)
-    p.add_argument("--distill-steps", type=_positive_int, default=4000)
-    p.add_argument("--batch-size", type=_positive_int, default=64)
-    p.add_argument("--bank-passes", type=_positive_int, default=2)
+    p.add_argument(
+        "--prune-steps", type=_positive_int, default=1000, help="gate-training steps (1000)"
+    )
+    p.add_argument(
+        "--finetune-steps", type=_nonneg_int, default=6500, help="cut-model fine-tune steps (6500)"
+    )
+    p.add_argument(
+        "--distill-steps", type=_positive_int, default=4000, help="distillation steps (4000)"
+    )
+    p.add_argument("--batch-size", type=_positive_int, default=64, help="windows per step (64)")
+    p.add_argument(
+        "--bank-passes",
+        type=_positive_int,
+        default=2,
+        help="passes over the windows in the teacher-trajectory bank (2)",
+    )
     p.add_argument(
         "--obs-keys",
         default=None,
         help="observation recipe, e.g. 'keypoint,state:2' (key:K = first K columns); default: "
         "the checkpoint's task.dataset",
     )
-    p.add_argument("--seed", type=_nonneg_int, default=0)
+    p.add_argument("--seed", type=_nonneg_int, default=0, help="seed of everything random (0)")
     p.add_argument("--threads", type=_positive_int, default=None, help="torch threads")
     p.add_argument("--no-onnx", action="store_true", help="skip the ONNX export")
     p.set_defaults(func=run_compress)
