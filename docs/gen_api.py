@@ -18,7 +18,8 @@ SECTIONS: dict[str, list[str]] = {
         "insert_gates", "remove_gates", "GateSet", "finalize", "PruneResult", "selection_result",
         "apply_prune", "save_pruned", "load_pruned", "read_prune_meta", "prune_and_finetune",
         "ConsistencyDistiller", "DistillConfig", "DistributionMatchingDistiller",
-        "DistributionMatchingConfig", "fit", "GenericAdapter", "with_example_inputs",
+        "DistributionMatchingConfig", "TrajectoryDistiller", "TrajectoryConfig", "fit",
+        "GenericAdapter", "with_example_inputs",
         "load_diffusion_policy", "export", "analyze",
     ],
     "policyprune.adapter": ["Adapter", "Block", "BlockGroup", "DenoiserInputs"],
@@ -33,6 +34,8 @@ SECTIONS: dict[str, list[str]] = {
     ],
     "policyprune.sampling.registry": ["build_sampler", "sampler_kind"],
     "policyprune.distill": ["distill"],
+    "policyprune.distill.bank": ["build_bank", "BankBatches"],
+    "policyprune.compress": ["compress", "CompressConfig", "Windows", "parse_obs_keys"],
     "policyprune.train": ["fit", "BatchStream", "NonFiniteError"],
     "policyprune.checkpoint": ["save_state", "load_state"],
     "policyprune.errors": [

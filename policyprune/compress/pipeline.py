@@ -243,6 +243,14 @@ def compress(
         export_onnx: write ``student.onnx`` (needs onnx / onnxruntime).
         unnormalize_action: maps normalised actions to the environment's units (report).
         log: progress lines (default: none).
+
+    A runnable example is in the module docstring; bad input is refused before any work:
+
+    >>> compress(torch.nn.Linear(1, 1), "ddpm", [], "out")
+    Traceback (most recent call last):
+    ...
+    policyprune.errors.InvalidType: schedule: expected a DiscreteSchedule, got str; compress \
+distils with TrajectoryDistiller (DDPM-style teachers)
     """
     from .. import prune_and_finetune, save_pruned
     from ..distill import TrajectoryConfig, TrajectoryDistiller

@@ -103,6 +103,15 @@ class Windows:
         action_key: the buffer's action key.
         obs_dim: expected observation width (checked: a dataset that does not match the
             policy's config fails here, naming both).
+
+    >>> buf = ReplayBuffer({"obs": np.zeros((8, 3)), "action": np.zeros((8, 2))}, np.array([8]))
+    >>> len(Windows(buf, parse_obs_keys("obs"), horizon=4, n_obs_steps=2, n_action_steps=2))
+    7
+    >>> Windows(buf, parse_obs_keys("obs"), 4, 2, 2, obs_dim=5)
+    Traceback (most recent call last):
+    ...
+    policyprune.errors.InvalidValue: obs_keys: expected an observation of 5 numbers per frame \
+(the policy's obs_dim), got 3 from obs
     """
 
     def __init__(

@@ -88,7 +88,14 @@ def build_bank(
     ``noise`` (N, *A) and ``trajectory`` (N, grid + 1, *A), N = ``passes x len(windows)``, in
     window order per pass. ``d``'s random-stream counter is restored afterwards.
 
-    Raises ``ValueError`` when ``out`` holds a bank of another grid, or non-finite values."""
+    Raises ``ValueError`` when ``out`` holds a bank of another grid, or non-finite values
+    (a runnable build is in the module docstring).
+
+    >>> build_bank(None, [], "bank", passes=0)
+    Traceback (most recent call last):
+    ...
+    policyprune.errors.InvalidValue: passes: expected an int >= 1, got 0
+    """
     from safetensors.torch import load_file, save_file
 
     check_int("passes", passes, low=1)
@@ -168,7 +175,13 @@ class BankBatches:
     """Re-iterable random batches of a bank (one pass = ``N // batch_size`` batches), shaped like
     the distiller's batches: ``action`` (the teacher's endpoint), ``cond``, ``noise`` and
     ``trajectory``. Pass ``k`` uses the permutation ``default_rng([seed, k, 7])``; the pass
-    counter is the checkpointed state (``state_dict``)."""
+    counter is the checkpointed state (``state_dict``).
+
+    >>> bank = {"cond": {"c": torch.zeros(5, 1)}, "noise": torch.zeros(5, 2),
+    ...         "trajectory": torch.zeros(5, 3, 2)}
+    >>> b = BankBatches(bank, 2, seed=0); [x["noise"].shape[0] for x in b], b.state_dict()
+    ([2, 2], {'epoch': 1})
+    """
 
     def __init__(self, bank: dict[str, Any], batch_size: int, seed: int) -> None:
         check_int("batch_size", batch_size, low=1)

@@ -254,6 +254,13 @@ class TrajectoryDistiller:
         for batch in loader:            # or batches of a bank made with d.trajectories
             opt.zero_grad(); d.loss(batch).backward(); opt.step()
         d.save("runs/traj", opt); actions = d.sampler().sample(cond)
+
+    >>> import copy
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> t = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=2,
+    ...     n_head=2, n_emb=16, causal_attn=True)
+    >>> TrajectoryDistiller(t, copy.deepcopy(t), DiscreteSchedule.make(100)).sampler().positions
+    [95, 70, 45, 20]
     """
 
     def __init__(
