@@ -742,6 +742,11 @@ def _policy_only(path: Path) -> tuple[Any, DiscreteSchedule]:
 
 
 def _register() -> None:
+    # Only the installed module registers: the repository's ``adapters/`` folder can also be
+    # imported as a top-level package (pytest's doctest collection does), and its second copy
+    # of the model class would not be the one the ``dpt`` adapter knows.
+    if not __name__.startswith("policyprune."):
+        return
     from policyprune.compress.sources import Reader, register_reader
 
     register_reader(
