@@ -655,22 +655,29 @@ def report(run: Path, out: Path) -> None:
         import matplotlib.pyplot as plt
     except ImportError:
         return
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    for c in curves:
-        if not c["points"]:
-            continue
-        for k in [k for k in c["points"][0] if k.startswith("nfe")]:
-            ax.plot(
-                [p["cpu_minutes"] for p in c["points"]],
-                [p[k]["score"] for p in c["points"]],
-                marker="o",
-                label=f"{c['student']} {k.upper()}",
-            )
+    fig, ax = plt.subplots(figsize=(9, 5.5))
+    # one colour per line (tab20 has enough), one line style per method
+    style = {"traj": "-", "cd": "--", "dmd": ":"}
+    lines = [(c, k) for c in curves if c["points"] for k in c["points"][0] if k.startswith("nfe")]
+    colours = plt.get_cmap("tab20")
+    for i, (c, k) in enumerate(lines):
+        ax.plot(
+            [p["cpu_minutes"] for p in c["points"]],
+            [p[k]["score"] for p in c["points"]],
+            marker="o",
+            ms=3,
+            ls=style.get(c.get("kind", ""), "-"),
+            color=colours(i % 20),
+            label=f"{c['student']} {k.upper()}",
+        )
     for i, (k, v) in enumerate(refs.items()):
-        ax.axhline(v["score"], ls="--", color=f"C{7 + i}", lw=1, label=k)
+        ax.axhline(v["score"], ls="-.", color="0.4", lw=1 + 0.5 * i, label=k)
     ax.set_xlabel("distillation core-minutes")
     ax.set_ylabel("closed-loop score (10 training-side states)")
-    ax.legend(fontsize=7)
+    ax.set_title(
+        "solid: trajectory, dashed: consistency, dotted: distribution matching", fontsize=9
+    )
+    ax.legend(fontsize=6, loc="center left", bbox_to_anchor=(1.0, 0.5))
     fig.tight_layout()
     fig.savefig(out / "pilot.png", dpi=120)
 
