@@ -149,11 +149,15 @@ def test_schema_cells_and_fields(scored: tuple[Path, dict]) -> None:
     assert cm4["cpu_minutes_parts"] == {"stage1": 1.5, "distill": 2.25}
     assert cm4["depth"] == 1 and cm4["sampler"] == "cm" and cm4["kind"] == "cd"
     assert cm4["training_seed"] == 0 and by["lightdp-1-2-cm4@seed1"]["training_seed"] == 1
-    assert cm4["curve"][0] == {"step": 5, "cpu_minutes": 1.0,
-                               "nfe4": {"score": 0.1, "success": 0.0}}
+    assert cm4["curve"][0] == {
+        "step": 5,
+        "cpu_minutes": 1.0,
+        "nfe4": {"score": 0.1, "success": 0.0},
+    }
     # the row's score is re-derivable from its per-seed scores
-    pooled = np.concatenate([np.asarray(cm4["splits"][s]["per_seed_scores"])
-                             for s in ("test", "held_out")], axis=1)
+    pooled = np.concatenate(
+        [np.asarray(cm4["splits"][s]["per_seed_scores"]) for s in ("test", "held_out")], axis=1
+    )
     assert cm4["score"] == pytest.approx(pooled.mean())
     assert cm4["retention"] == pytest.approx(cm4["score"] / t["score"])
     assert by["lightdp-1-2-dmd2"]["sampler"] == "dmd"
@@ -183,14 +187,28 @@ def test_targets_missing_rows_are_missing(scored: tuple[Path, dict]) -> None:
 
 def test_targets_read_best_learned_row() -> None:
     def row(cell, score, sel="learned", scheme="4:8", nfe=4, kind="cd", primary=True):
-        return {"cell": cell, "score": score, "score_std": 0.01, "selection": sel,
-                "scheme": scheme, "nfe": nfe, "kind": kind, "retention": score / 0.5,
-                "retention_ci95": [score / 0.5 - 0.02, score / 0.5 + 0.02],
-                "primary_training_seed": primary, "cpu_minutes": 130.0, "student": cell}
+        return {
+            "cell": cell,
+            "score": score,
+            "score_std": 0.01,
+            "selection": sel,
+            "scheme": scheme,
+            "nfe": nfe,
+            "kind": kind,
+            "retention": score / 0.5,
+            "retention_ci95": [score / 0.5 - 0.02, score / 0.5 + 0.02],
+            "primary_training_seed": primary,
+            "cpu_minutes": 130.0,
+            "student": cell,
+        }
 
-    rows = [row("lightdp-4-8-cm4", 0.45), row("lightdp-4-8-dmd4", 0.499, kind="dmd"),
-            row("lightdp-4-8-cm4@seed1", 0.6, primary=False),
-            row("svd-4-8-cm4", 0.40, sel="svd"), row("first-4-8-cm4", 0.41, sel="first")]
+    rows = [
+        row("lightdp-4-8-cm4", 0.45),
+        row("lightdp-4-8-dmd4", 0.499, kind="dmd"),
+        row("lightdp-4-8-cm4@seed1", 0.6, primary=False),
+        row("svd-4-8-cm4", 0.40, sel="svd"),
+        row("first-4-8-cm4", 0.41, sel="first"),
+    ]
     t = {x["target"][:6]: x for x in table2.check_targets(rows)}
     d4 = t["D4/4-8"]
     assert d4["cell"] == "lightdp-4-8-dmd4" and d4["status"] == "met"  # 99.8 %, any method
@@ -216,9 +234,7 @@ def test_bootstrap_identical_is_exactly_one_and_degraded_lower() -> None:
     assert b["ci95"][1] < 1.0 and b["ci95"][0] < b["retention"] < b["ci95"][1]
     assert b["retention"] == pytest.approx(worse.mean() / teacher.mean())
     # paired: the same state draw for both, so a constant factor has no width at all
-    assert table2.bootstrap_retention(0.9 * teacher, teacher)["ci95"] == pytest.approx(
-        [0.9, 0.9]
-    )
+    assert table2.bootstrap_retention(0.9 * teacher, teacher)["ci95"] == pytest.approx([0.9, 0.9])
     # fixed seed: reproducible; another seed: another interval
     assert table2.bootstrap_retention(worse, teacher)["ci95"] == b["ci95"]
     assert table2.bootstrap_retention(worse, teacher, seed=5)["ci95"] != b["ci95"]
@@ -237,8 +253,9 @@ def test_cache_reused_then_invalidated_by_new_weights(
 ) -> None:
     root, data = scored
     count = Counter(monkeypatch)
-    kw = dict(seeds=(0, 1), out=None, cache=root / "cache",
-              teacher_samplers=root / "none.json", **FAST)
+    kw = dict(
+        seeds=(0, 1), out=None, cache=root / "cache", teacher_samplers=root / "none.json", **FAST
+    )
     again = table2.score_table([root / "students"], root / "teacher", **kw)
     assert count.calls == 0
     assert [r["score"] for r in again["rows"]] == [r["score"] for r in data["rows"]]
@@ -252,8 +269,9 @@ def test_cache_reused_then_invalidated_by_new_weights(
     assert count.calls == 4 and new["rows"][-1]["cell"] == "lightdp-1-2-dmd2"
     # other states are another key too
     count.calls = 0
-    table2.score_table([root / "students" / "1-2-learned-cd"], root / "teacher",
-                       **{**kw, "n_states": 1})
+    table2.score_table(
+        [root / "students" / "1-2-learned-cd"], root / "teacher", **{**kw, "n_states": 1}
+    )
     assert count.calls == 3 * 2 * 2  # teacher + cm4 + cm1, 2 splits, 2 seeds
 
 
@@ -263,25 +281,53 @@ def test_rescore_matches_the_table(
 ) -> None:
     root, data = scored
     by = {r["cell"]: r for r in data["rows"]}
-    common = ["--splits", "test", "held_out", "--seeds", "0", "1", "--states", "2",
-              "--max-steps", "16", "--teacher", str(root / "teacher")]
-    res = table2.main(["rescore", "--model", str(root / "students" / "1-2-learned-cd"),
-                       "--nfe", "4", *common])
+    common = [
+        "--splits",
+        "test",
+        "held_out",
+        "--seeds",
+        "0",
+        "1",
+        "--states",
+        "2",
+        "--max-steps",
+        "16",
+        "--teacher",
+        str(root / "teacher"),
+    ]
+    res = table2.main(
+        ["rescore", "--model", str(root / "students" / "1-2-learned-cd"), "--nfe", "4", *common]
+    )
     out = json.loads(capsys.readouterr().out)
     assert list(out["cells"]) == ["lightdp-1-2-cm4"] == list(res["cells"])
     got = out["cells"]["lightdp-1-2-cm4"]["held_out"]
-    assert got["per_seed_scores"] == by["lightdp-1-2-cm4"]["splits"]["held_out"][
-        "per_seed_scores"]
-    res = table2.main(["rescore", "--model", str(root / "teacher"), "--sampler", "ddpm-100",
-                       "--cache", str(tmp_path / "cache"), *common[:-2]])
+    assert got["per_seed_scores"] == by["lightdp-1-2-cm4"]["splits"]["held_out"]["per_seed_scores"]
+    res = table2.main(
+        [
+            "rescore",
+            "--model",
+            str(root / "teacher"),
+            "--sampler",
+            "ddpm-100",
+            "--cache",
+            str(tmp_path / "cache"),
+            *common[:-2],
+        ]
+    )
     capsys.readouterr()
     assert res["cells"]["teacher-ddpm100"]["test"]["score"] == pytest.approx(
         by["teacher-ddpm100"]["splits"]["test"]["score"]
     )
     # the teacher's rescore filled the table's cache: the table rolls out the students only
     count = Counter(monkeypatch)
-    table2.score_table([root / "students" / "1-2-learned-cd"], root / "teacher", seeds=(0, 1),
-                       out=None, cache=tmp_path / "cache", **FAST)
+    table2.score_table(
+        [root / "students" / "1-2-learned-cd"],
+        root / "teacher",
+        seeds=(0, 1),
+        out=None,
+        cache=tmp_path / "cache",
+        **FAST,
+    )
     assert count.calls == 2 * 2 * 2  # cm4 + cm1, 2 splits, 2 seeds; the teacher from the cache
 
 
@@ -303,8 +349,12 @@ def test_student_json_checked(tmp_path: Path) -> None:
     (tmp_path / "student.json").write_text(json.dumps({"scheme": "4:8"}))
     with pytest.raises(ValueError, match="missing"):
         table2.load_student_info(tmp_path)
-    info = {k: None for k in table2.REQUIRED} | {"scheme": "4:8", "selection": "learned",
-                                                 "kind": "dmd", "nfes": [1, 2]}
+    info = {k: None for k in table2.REQUIRED} | {
+        "scheme": "4:8",
+        "selection": "learned",
+        "kind": "dmd",
+        "nfes": [1, 2],
+    }
     (tmp_path / "student.json").write_text(json.dumps(info))
     with pytest.raises(ValueError, match="exactly one NFE"):
         table2.load_student_info(tmp_path)
@@ -320,8 +370,16 @@ def test_cli_bad_inputs(folders: Path, tmp_path: Path, capsys) -> None:
         (["--students", str(root / "students"), "--seeds", *teacher], "--seeds"),
         (["--students", str(root / "students"), "--seeds", "1", "1", *teacher], "--seeds"),
         (["--students", str(root / "students"), "--teacher", str(tmp_path)], "--teacher"),
-        (["--students", str(root / "students"), "--states-file", str(tmp_path / "x.json"),
-          *teacher], "--states-file"),
+        (
+            [
+                "--students",
+                str(root / "students"),
+                "--states-file",
+                str(tmp_path / "x.json"),
+                *teacher,
+            ],
+            "--states-file",
+        ),
         (["rescore", "--model", str(tmp_path / "nope")], "--model: no such directory"),
         (["rescore", "--model", str(root / "teacher"), "--nfe", "0"], "--nfe"),
     ]
@@ -342,8 +400,12 @@ def test_latency_rows(tmp_path: Path) -> None:
     _teacher(tmp_path)
     _student(tmp_path, "1-2-learned-dmd", "dmd", scale=0.9)
     data = table2.score_table(
-        [tmp_path / "students"], tmp_path / "teacher", seeds=(0,), out=tmp_path / "out",
-        cache=tmp_path / "cache", teacher_samplers=tmp_path / "none.json",
+        [tmp_path / "students"],
+        tmp_path / "teacher",
+        seeds=(0,),
+        out=tmp_path / "out",
+        cache=tmp_path / "cache",
+        teacher_samplers=tmp_path / "none.json",
         **{**FAST, "n_states": 1, "latency": True},
     )
     by = {r["cell"]: r for r in data["rows"]}
@@ -389,11 +451,48 @@ def test_teacher_samplers_section_of_the_committed_audit() -> None:
         theirs = np.mean([ref["per_seed_mean"][ref["seeds"].index(s)] for s in common])
         assert by[r["row"]]["retention_vs_ddpm100"] == pytest.approx(mine / theirs)
         assert by[r["row"]]["paired_seeds"] == len(common)
-    data = {"header": {"command": "c", "started": "s", "finished": "f", "machine": {},
-                       "load_avg_1m_start": 1.0, "load_avg_1m_end": 1.0,
-                       "teacher": {"path": "t", "step": 1}, "states_file": "x",
-                       "state_sets": {}, "splits": [], "seeds": [0], "threads": 1,
-                       "max_steps": 300, "retention": "r"},
-            "rows": [], "targets": table2.check_targets([]), "teacher_samplers": sec}
+    data = {
+        "header": {
+            "command": "c",
+            "started": "s",
+            "finished": "f",
+            "machine": {},
+            "load_avg_1m_start": 1.0,
+            "load_avg_1m_end": 1.0,
+            "teacher": {"path": "t", "step": 1},
+            "states_file": "x",
+            "state_sets": {},
+            "splits": [],
+            "seeds": [0],
+            "threads": 1,
+            "max_steps": 300,
+            "retention": "r",
+        },
+        "rows": [],
+        "targets": table2.check_targets([]),
+        "teacher_samplers": sec,
+    }
     md = table2.markdown(data)
     assert "| `ddim-100-clipeps` |" in md and "missing (no row)" in md
+
+
+def test_readme_and_method_quote_the_recorded_table():
+    """The headline retention numbers in README.md and docs/method.md are the result file's."""
+    import json
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    rows = {
+        r["cell"]: r
+        for r in json.loads((root / "benchmarks/pusht/results/pusht_table2.json").read_text())[
+            "rows"
+        ]
+    }
+    readme = (root / "README.md").read_text()
+    method = (root / "docs/method.md").read_text()
+    for cell in ("lightdp-4-8-traj4", "lightdp-2-8-traj4", "lightdp-2-8-traj1"):
+        pct = f"{100 * rows[cell]['retention']:.1f} %"
+        assert pct in readme, (cell, pct)
+        assert pct in method, (cell, pct)
+    lo, hi = rows["lightdp-4-8-traj4"]["retention_ci95"]
+    assert f"[{100 * lo:.1f}, {100 * hi:.1f}]" in readme
