@@ -25,7 +25,7 @@ import copy
 import dataclasses
 import json
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -35,6 +35,7 @@ import torch
 from torch import nn
 
 import policyprune as pp
+from policyprune.compress import WindowBatches
 from policyprune.distill import ConsistencyDistiller, DistillConfig, distill
 from policyprune.errors import check_real
 from policyprune.sampling import ConsistencySampler, DDIMSampler, DDPMSampler
@@ -78,29 +79,15 @@ class Budget:
         )
 
 
-class Batches:
-    """Re-iterable random training batches (one pass = ``len(train) // batch_size`` batches).
-
-    Pass ``n`` draws the seeded permutation ``default_rng([seed, n])``; the pass counter is the
-    state a checkpoint keeps (``state_dict``), so a resumed run sees the data an uninterrupted
-    one would.
-    """
+class Batches(WindowBatches):
+    """Re-iterable random training batches of the teacher's windows: the library's
+    :class:`policyprune.compress.WindowBatches` (pass ``n`` draws the permutation
+    ``default_rng([seed, n])``; the pass counter is what a checkpoint keeps), with ``data`` kept
+    under its old name."""
 
     def __init__(self, data: Data, batch_size: int, seed: int) -> None:
-        self.data, self.batch_size, self.seed, self.epoch = data, batch_size, seed, 0
-
-    def __iter__(self) -> Iterator[dict[str, Any]]:
-        rng = np.random.default_rng([self.seed, self.epoch])
-        self.epoch += 1
-        perm = rng.permutation(len(self.data.train))
-        for i in range(len(perm) // self.batch_size):
-            yield self.data.batch(perm[i * self.batch_size : (i + 1) * self.batch_size])
-
-    def state_dict(self) -> dict[str, int]:
-        return {"epoch": self.epoch}
-
-    def load_state_dict(self, state: dict[str, int]) -> None:
-        self.epoch = int(state["epoch"])
+        super().__init__(data, batch_size, seed)
+        self.data = data
 
 
 def train_denoiser(

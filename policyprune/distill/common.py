@@ -14,10 +14,14 @@ Example:
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
+import os
+from collections.abc import Iterator, Mapping
+from typing import Any
 
 import torch
-from torch import nn
+from torch import Tensor, nn
+
+from ..errors import InvalidType, InvalidValue
 
 
 def unwrap(module: nn.Module) -> nn.Module:
@@ -67,4 +71,61 @@ def mix_seed(seed: int, rank: int, count: int, multipliers: tuple[int, int, int]
     return ((seed * a + rank * b + count * c) % (1 << 64)) % (1 << 63)
 
 
-__all__ = ["eval_mode", "mix_seed", "rank", "unwrap", "world_size"]
+def check_batch(batch: Any) -> tuple[Tensor, Any]:
+    """``(batch["action"], batch["cond"])`` of a distillation batch, checked: a dict with a float
+    ``action`` tensor (B, ...) and a ``cond`` dict.
+
+    >>> check_batch({"cond": {}})
+    Traceback (most recent call last):
+    ...
+    policyprune.errors.InvalidValue: batch: expected a dict with keys 'action' and 'cond', got ['cond']
+    """
+    if not isinstance(batch, Mapping) or "action" not in batch or "cond" not in batch:
+        got = sorted(batch) if isinstance(batch, Mapping) else type(batch).__name__
+        raise InvalidValue("batch", "a dict with keys 'action' and 'cond'", repr(got))
+    x0, cond = batch["action"], batch["cond"]
+    if not isinstance(x0, Tensor) or x0.ndim < 2 or not x0.is_floating_point():
+        got = tuple(x0.shape) if isinstance(x0, Tensor) else type(x0).__name__
+        raise InvalidValue("batch['action']", "a float tensor (B, *action_shape)", repr(got))
+    if not isinstance(cond, Mapping):
+        raise InvalidType("batch['cond']", "a dict", type(cond).__name__)
+    return x0, cond
+
+
+def save_distiller(
+    distiller: Any, path: str | os.PathLike, optimizer: torch.optim.Optimizer | None = None
+) -> None:
+    """Write ``distiller.state_dict()`` (and the optimizer's) to the checkpoint directory
+    ``path`` (:func:`policyprune.checkpoint.save_state`: atomic, no pickle; no RNG states:
+    :func:`policyprune.train.fit` keeps those)."""
+    from ..checkpoint import save_state
+
+    objects: dict[str, Any] = {"distiller": distiller}
+    if optimizer is not None:
+        objects["optimizer"] = optimizer
+    save_state(path, objects, rng=False)
+
+
+def load_distiller(
+    distiller: Any, path: str | os.PathLike, optimizer: torch.optim.Optimizer | None = None
+) -> None:
+    """Restore :func:`save_distiller`'s directory, or the distiller of a ``fit`` checkpoint saved
+    with ``state={"distiller": d}`` (and the optimizer state, when given)."""
+    from ..checkpoint import load_state
+
+    objects: dict[str, Any] = {"distiller": distiller}
+    if optimizer is not None:
+        objects["optimizer"] = optimizer
+    load_state(path, objects, rng=False, strict=False)
+
+
+__all__ = [
+    "check_batch",
+    "eval_mode",
+    "load_distiller",
+    "mix_seed",
+    "rank",
+    "save_distiller",
+    "unwrap",
+    "world_size",
+]

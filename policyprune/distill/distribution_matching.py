@@ -75,7 +75,6 @@ import torch
 from torch import Tensor, nn
 
 from ..adapter import Adapter, Conditioning, check_denoiser_output, get_adapter
-from ..checkpoint import load_state, save_state
 from ..errors import (
     InvalidType,
     InvalidValue,
@@ -87,7 +86,15 @@ from ..errors import (
 from ..sampling.samplers import DDIMSampler, EDMSampler, Sampler, check_kinds
 from ..sampling.schedules import DiscreteSchedule, EDMSchedule, Schedule
 from ..sampling.solvers import guided
-from .common import eval_mode, mix_seed, rank, world_size
+from .common import (
+    check_batch,
+    eval_mode,
+    load_distiller,
+    mix_seed,
+    rank,
+    save_distiller,
+    world_size,
+)
 from .config import DistillConfig
 
 FORMAT = "policyprune.distribution_matching/1"
@@ -579,7 +586,7 @@ class DistributionMatchingDistiller:
         """The parts of :meth:`loss` (each with its graph; one call, one step of the random
         stream): ``fake`` always; ``generator`` and (``anchor_weight > 0``) the unweighted
         ``anchor`` on generator steps. :attr:`last` keeps them detached."""
-        x_data, cond = _check_batch(batch)
+        x_data, cond = check_batch(batch)
         gen_step = self.is_generator_step
         rng = self._generator_rng(x_data.device)
         self.draws += 1
@@ -708,31 +715,12 @@ class DistributionMatchingDistiller:
         """Write generator, fake network, counters, config (and optionally the optimizer state)
         to the checkpoint directory ``path`` (:func:`policyprune.checkpoint.save_state`: atomic,
         no pickle). The global random states are not saved (:func:`policyprune.train.fit` does)."""
-        objects: dict[str, Any] = {"distiller": self}
-        if optimizer is not None:
-            objects["optimizer"] = optimizer
-        save_state(path, objects, rng=False)
+        save_distiller(self, path, optimizer)
 
     def load(self, path: str | os.PathLike, optimizer: torch.optim.Optimizer | None = None) -> None:
         """Restore :meth:`save`'s directory, or the distiller in a :func:`~policyprune.train.fit`
         checkpoint saved with ``state={"distiller": d}`` (and the optimizer state, when given)."""
-        objects: dict[str, Any] = {"distiller": self}
-        if optimizer is not None:
-            objects["optimizer"] = optimizer
-        load_state(path, objects, rng=False, strict=False)
-
-
-def _check_batch(batch: Any) -> tuple[Tensor, Conditioning]:
-    if not isinstance(batch, Mapping) or "action" not in batch or "cond" not in batch:
-        got = sorted(batch) if isinstance(batch, Mapping) else type(batch).__name__
-        raise InvalidValue("batch", "a dict with keys 'action' and 'cond'", repr(got))
-    x0, cond = batch["action"], batch["cond"]
-    if not isinstance(x0, Tensor) or x0.ndim < 2 or not x0.is_floating_point():
-        got = tuple(x0.shape) if isinstance(x0, Tensor) else type(x0).__name__
-        raise InvalidValue("batch['action']", "a float tensor (B, *action_shape)", repr(got))
-    if not isinstance(cond, Mapping):
-        raise InvalidType("batch['cond']", "a dict", type(cond).__name__)
-    return x0, cond
+        load_distiller(self, path, optimizer)
 
 
 __all__ = [

@@ -68,12 +68,19 @@ import torch
 from torch import Tensor, nn
 
 from ..adapter import Adapter, Conditioning, check_denoiser_output, get_adapter
-from ..checkpoint import load_state, save_state
 from ..errors import InvalidType, InvalidValue, check_choice, check_int, check_real, check_type
 from ..sampling.samplers import DDIMSampler, check_kinds
 from ..sampling.schedules import DiscreteSchedule, Schedule
 from ..sampling.solvers import SOLVERS, STOCHASTIC, get_solver, guided
-from .common import eval_mode, mix_seed, rank, world_size
+from .common import (
+    check_batch,
+    eval_mode,
+    load_distiller,
+    mix_seed,
+    rank,
+    save_distiller,
+    world_size,
+)
 from .config import DistillConfig
 from .distribution_matching import DistributionMatchingConfig, _ClampStraightThrough
 
@@ -365,7 +372,7 @@ class TrajectoryDistiller:
         """``batch`` with ``"noise"`` (B, *A) drawn here and ``"trajectory"``
         (B, len(grid) + 1, *A): the teacher's ODE states at every grid position, from the
         scaled noise at the first to the sample at the last (no gradients)."""
-        x_data, cond = _check_batch(batch)
+        x_data, cond = check_batch(batch)
         rng = self._rng(x_data.device)
         z = torch.randn(x_data.shape, generator=rng, device=x_data.device, dtype=x_data.dtype)
         fn = self._denoiser(self.teacher, cond, "teacher")
@@ -406,7 +413,7 @@ class TrajectoryDistiller:
 
     def loss(self, batch: Mapping[str, Any]) -> Tensor:
         """The regression loss onto the teacher's trajectory (one scalar, student graph only)."""
-        x_data, cond = _check_batch(batch)
+        x_data, cond = check_batch(batch)
         if "trajectory" not in batch:
             batch = self.trajectories(batch)
         traj = batch["trajectory"]
@@ -482,31 +489,12 @@ class TrajectoryDistiller:
     def save(self, path: str | os.PathLike, optimizer: torch.optim.Optimizer | None = None) -> None:
         """Write the student, counter and config (and the optimizer) to the checkpoint
         directory ``path`` (atomic, no pickle)."""
-        objects: dict[str, Any] = {"distiller": self}
-        if optimizer is not None:
-            objects["optimizer"] = optimizer
-        save_state(path, objects, rng=False)
+        save_distiller(self, path, optimizer)
 
     def load(self, path: str | os.PathLike, optimizer: torch.optim.Optimizer | None = None) -> None:
         """Restore :meth:`save`'s directory (or a ``fit`` checkpoint with
         ``state={"distiller": d}``)."""
-        objects: dict[str, Any] = {"distiller": self}
-        if optimizer is not None:
-            objects["optimizer"] = optimizer
-        load_state(path, objects, rng=False, strict=False)
-
-
-def _check_batch(batch: Any) -> tuple[Tensor, Conditioning]:
-    if not isinstance(batch, Mapping) or "action" not in batch or "cond" not in batch:
-        got = sorted(batch) if isinstance(batch, Mapping) else type(batch).__name__
-        raise InvalidValue("batch", "a dict with keys 'action' and 'cond'", repr(got))
-    x0, cond = batch["action"], batch["cond"]
-    if not isinstance(x0, Tensor) or x0.ndim < 2 or not x0.is_floating_point():
-        got = tuple(x0.shape) if isinstance(x0, Tensor) else type(x0).__name__
-        raise InvalidValue("batch['action']", "a float tensor (B, *action_shape)", repr(got))
-    if not isinstance(cond, Mapping):
-        raise InvalidType("batch['cond']", "a dict", type(cond).__name__)
-    return x0, cond
+        load_distiller(self, path, optimizer)
 
 
 __all__ = ["MODES", "TrajectoryConfig", "TrajectoryDistiller", "default_positions"]
