@@ -71,6 +71,63 @@ def mix_seed(seed: int, rank: int, count: int, multipliers: tuple[int, int, int]
     return ((seed * a + rank * b + count * c) % (1 << 64)) % (1 << 63)
 
 
+def check_positions(config: Any) -> None:
+    """Validate (and, frozen dataclass or not, normalise to a tuple) ``config.positions``:
+    ``None`` or ``config.nfe`` strictly decreasing ints >= 1 (JSON gives lists)."""
+    positions = config.positions
+    if positions is None:
+        return
+    if not isinstance(positions, (tuple, list)):
+        raise InvalidType("positions", "None or a tuple of ints", type(positions).__name__)
+    object.__setattr__(config, "positions", tuple(positions))  # configs compare equal
+    for i, p in enumerate(config.positions):
+        if isinstance(p, bool) or not isinstance(p, int) or p < 1:
+            raise InvalidValue(f"positions[{i}]", "an int >= 1", repr(p))
+    if len(config.positions) != config.nfe:
+        raise InvalidValue(
+            "positions", f"{config.nfe} position(s) (nfe={config.nfe})", repr(config.positions)
+        )
+    if any(b >= a for a, b in zip(config.positions, config.positions[1:])):
+        raise InvalidValue(
+            "positions", "strictly decreasing positions (largest first)", repr(config.positions)
+        )
+
+
+class ConfigDict:
+    """``to_dict`` / ``from_dict`` of a frozen config dataclass with an optional ``positions``
+    tuple (JSON-ready; unknown keys are an error, naming the fields).
+
+    >>> from policyprune.distill import TrajectoryConfig
+    >>> c = TrajectoryConfig(nfe=1, positions=(95,))
+    >>> c.to_dict()["positions"], TrajectoryConfig.from_dict(c.to_dict()) == c
+    ([95], True)
+    >>> TrajectoryConfig.from_dict({"nfe": 2, "skip": 3})  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    policyprune.errors.InvalidValue: TrajectoryConfig: expected fields among [...], got ['skip']
+    """
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (``positions`` as a list)."""
+        import dataclasses
+
+        out = dataclasses.asdict(self)  # type: ignore[call-overload]
+        if out.get("positions") is not None:
+            out["positions"] = list(out["positions"])
+        return out
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> Any:
+        """Inverse of :meth:`to_dict`."""
+        import dataclasses
+
+        names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise InvalidValue(cls.__name__, f"fields among {sorted(names)}", repr(unknown))
+        return cls(**data)
+
+
 def check_batch(batch: Any) -> tuple[Tensor, Any]:
     """``(batch["action"], batch["cond"])`` of a distillation batch, checked: a dict with a float
     ``action`` tensor (B, ...) and a ``cond`` dict.
@@ -120,7 +177,9 @@ def load_distiller(
 
 
 __all__ = [
+    "ConfigDict",
     "check_batch",
+    "check_positions",
     "eval_mode",
     "load_distiller",
     "mix_seed",

@@ -87,7 +87,9 @@ from ..sampling.samplers import DDIMSampler, EDMSampler, Sampler, check_kinds
 from ..sampling.schedules import DiscreteSchedule, EDMSchedule, Schedule
 from ..sampling.solvers import guided
 from .common import (
+    ConfigDict,
     check_batch,
+    check_positions,
     eval_mode,
     load_distiller,
     mix_seed,
@@ -104,7 +106,7 @@ WEIGHTINGS = ("eps", "dmd")
 
 # ---- config ----------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class DistributionMatchingConfig:
+class DistributionMatchingConfig(ConfigDict):
     """Hyper-parameters of distribution-matching distillation (validated on construction).
 
     Args:
@@ -150,22 +152,7 @@ class DistributionMatchingConfig:
     def __post_init__(self) -> None:
         check_int("nfe", self.nfe, low=1)
         check_choice("nfe", self.nfe, (1, 2))
-        if self.positions is not None:
-            check_type("positions", self.positions, (tuple, list), "None or a tuple of ints")
-            # frozen: normalise a list (from JSON) to a tuple so configs compare equal
-            object.__setattr__(self, "positions", tuple(self.positions))
-            for i, p in enumerate(self.positions):
-                check_int(f"positions[{i}]", p, low=1)
-            if len(self.positions) != self.nfe:
-                raise InvalidValue(
-                    "positions", f"{self.nfe} position(s) (nfe={self.nfe})", repr(self.positions)
-                )
-            if any(b >= a for a, b in zip(self.positions, self.positions[1:])):
-                raise InvalidValue(
-                    "positions",
-                    "strictly decreasing positions (largest first)",
-                    repr(self.positions),
-                )
+        check_positions(self)
         check_real("t_low", self.t_low, low=0, high=1)
         check_real("t_high", self.t_high, low=0, high=1)
         if self.t_low >= self.t_high:
@@ -213,31 +200,6 @@ class DistributionMatchingConfig:
         n = schedule.num_steps
         lo = max(1, math.ceil(self.t_low * n))
         return lo, min(n, max(lo, math.floor(self.t_high * n)))
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict.
-
-        >>> DistributionMatchingConfig(positions=(90,)).to_dict()["positions"]
-        [90]
-        """
-        out = dataclasses.asdict(self)
-        out["positions"] = None if self.positions is None else list(self.positions)
-        return out
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> DistributionMatchingConfig:
-        """Inverse of :meth:`to_dict`; unknown keys are an error.
-
-        >>> DistributionMatchingConfig.from_dict({"nfe": 2, "positions": [80, 40]}).positions
-        (80, 40)
-        """
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise InvalidValue(
-                "DistributionMatchingConfig", f"fields among {sorted(names)}", repr(unknown)
-            )
-        return cls(**data)
 
 
 # ---- helpers ---------------------------------------------------------------------------------

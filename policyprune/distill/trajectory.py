@@ -73,7 +73,9 @@ from ..sampling.samplers import DDIMSampler, check_kinds
 from ..sampling.schedules import DiscreteSchedule, Schedule
 from ..sampling.solvers import SOLVERS, STOCHASTIC, get_solver, guided
 from .common import (
+    ConfigDict,
     check_batch,
+    check_positions,
     eval_mode,
     load_distiller,
     mix_seed,
@@ -111,7 +113,7 @@ def default_positions(grid: list[int], nfe: int, schedule: Schedule) -> list[int
 
 
 @dataclass(frozen=True)
-class TrajectoryConfig:
+class TrajectoryConfig(ConfigDict):
     """Hyper-parameters of trajectory distillation (validated on construction).
 
     Args:
@@ -155,21 +157,7 @@ class TrajectoryConfig:
 
     def __post_init__(self) -> None:
         check_int("nfe", self.nfe, low=1)
-        if self.positions is not None:
-            check_type("positions", self.positions, (tuple, list), "None or a tuple of ints")
-            object.__setattr__(self, "positions", tuple(self.positions))  # JSON lists
-            for i, p in enumerate(self.positions):
-                check_int(f"positions[{i}]", p, low=1)
-            if len(self.positions) != self.nfe:
-                raise InvalidValue(
-                    "positions", f"{self.nfe} position(s) (nfe={self.nfe})", repr(self.positions)
-                )
-            if any(b >= a for a, b in zip(self.positions, self.positions[1:])):
-                raise InvalidValue(
-                    "positions",
-                    "strictly decreasing positions (largest first)",
-                    repr(self.positions),
-                )
+        check_positions(self)
         if self.solver in STOCHASTIC:
             raise InvalidValue(
                 "solver", f"a deterministic ODE solver among {sorted(SOLVERS)}", repr(self.solver)
@@ -214,29 +202,6 @@ class TrajectoryConfig:
                 repr(tuple(positions)),
             )
         return dataclasses.replace(self, positions=tuple(positions))
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict.
-
-        >>> TrajectoryConfig(nfe=1, positions=(100,)).to_dict()["positions"]
-        [100]
-        """
-        out = dataclasses.asdict(self)
-        out["positions"] = None if self.positions is None else list(self.positions)
-        return out
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> TrajectoryConfig:
-        """Inverse of :meth:`to_dict`; unknown keys are an error.
-
-        >>> TrajectoryConfig.from_dict({"nfe": 2, "positions": [100, 50]}).positions
-        (100, 50)
-        """
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise InvalidValue("TrajectoryConfig", f"fields among {sorted(names)}", repr(unknown))
-        return cls(**data)
 
 
 class TrajectoryDistiller:
