@@ -25,8 +25,8 @@ def add_compress(sub: Any) -> None:
     >>> build_parser().parse_args(["compress", "x.ckpt", "--data", "d.zarr", "--out", "o"]).nfe
     4
     """
-    from ..cli import _nonneg_int, _positive_int
-
+    # plain ints here: CompressConfig validates every count (field, expected, got; exit 2)
+    _positive_int = _nonneg_int = int
     p = sub.add_parser(
         "compress",
         help="a Diffusion Policy checkpoint -> pruned, distilled, exported student",
@@ -85,12 +85,12 @@ def run_compress(args: argparse.Namespace) -> int:
     everything went."""
     import torch
 
+    from ..errors import check_int
     from .pipeline import CompressConfig, compress
     from .sources import read_source
 
     if args.threads is not None:
-        torch.set_num_threads(args.threads)
-    source = read_source(args.checkpoint, args.data, args.obs_keys)
+        torch.set_num_threads(check_int("--threads", args.threads, low=1))
     config = CompressConfig(
         scheme=args.scheme,
         nfe=args.nfe,
@@ -102,6 +102,7 @@ def run_compress(args: argparse.Namespace) -> int:
         bank_passes=args.bank_passes,
         seed=args.seed,
     )
+    source = read_source(args.checkpoint, args.data, args.obs_keys)
     print(f"teacher: {source.description}", flush=True)
     result = compress(
         source.teacher,
