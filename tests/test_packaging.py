@@ -4,8 +4,9 @@ non-editable install while an editable one still imports it."""
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
+
+import tomllib
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -21,5 +22,7 @@ def test_every_subpackage_is_listed_in_pyproject():
             if "__pycache__" in rel.parts:
                 continue
             found.add(".".join([name, *rel.parts]) if rel.parts else name)
-    assert found - listed == set(), f"packages missing from pyproject.toml: {sorted(found - listed)}"
+    assert found - listed == set(), (
+        f"packages missing from pyproject.toml: {sorted(found - listed)}"
+    )
     assert listed - found == set(), f"listed but not found: {sorted(listed - found)}"
