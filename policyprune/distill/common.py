@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
 import torch
@@ -69,6 +69,86 @@ def mix_seed(seed: int, rank: int, count: int, multipliers: tuple[int, int, int]
     """
     a, b, c = multipliers
     return ((seed * a + rank * b + count * c) % (1 << 64)) % (1 << 63)
+
+
+class SeededGenerators:
+    """One ``torch.Generator`` per device, re-seeded on every call from ``(seed, rank, count)``
+    with a distiller's own odd ``multipliers`` (:func:`mix_seed`): the random stream of call
+    ``count`` depends on nothing else, so a resumed run redraws exactly.
+
+    >>> g = SeededGenerators((3, 5, 7))
+    >>> a = torch.rand(2, generator=g(torch.device("cpu"), 0, 4))
+    >>> torch.equal(a, torch.rand(2, generator=g(torch.device("cpu"), 0, 4)))
+    True
+    """
+
+    def __init__(self, multipliers: tuple[int, int, int]) -> None:
+        self.multipliers = multipliers
+        self._generators: dict[torch.device, torch.Generator] = {}
+
+    def __call__(self, device: torch.device, seed: int, count: int) -> torch.Generator:
+        gen = self._generators.get(device)
+        if gen is None:
+            gen = self._generators[device] = torch.Generator(device=device)
+        gen.manual_seed(mix_seed(seed, rank(), count, self.multipliers))
+        return gen
+
+
+def network_denoiser(
+    adapter: Any, schedule: Any, net: nn.Module, cond: Any, who: str
+) -> Callable[[Tensor, Any], Tensor]:
+    """``denoise(x, n)``: ``net``'s raw output at grid positions ``n`` (a python int or a (B,)
+    tensor), the condition prepared once, the output's shape checked (naming ``who``)."""
+    from ..adapter import check_denoiser_output
+
+    prepared = adapter.prepare_condition(net, cond)
+
+    def denoise(x: Tensor, n: Any) -> Tensor:
+        n = torch.as_tensor(n, device=x.device)
+        if n.ndim == 0:
+            n = n.expand(x.shape[0])
+        t = schedule.t_model(n, device=x.device, dtype=x.dtype)  # (B,)
+        return check_denoiser_output(x, adapter.denoise_prepared(net, x, t, prepared), who)
+
+    return denoise
+
+
+def teacher_denoiser(
+    adapter: Any,
+    schedule: Any,
+    teacher: nn.Module,
+    cond: Any,
+    guidance_scale: float | None,
+    uncond: Callable[[Any], Any] | None,
+) -> Callable[[Tensor, Any], Tensor]:
+    """The teacher's :func:`network_denoiser`, with classifier-free guidance when
+    ``guidance_scale`` is set (``uncond(cond)`` builds the unconditional condition)."""
+    from ..sampling.solvers import guided
+
+    fn = network_denoiser(adapter, schedule, teacher, cond, "teacher")
+    if guidance_scale is None:
+        return fn
+    if uncond is None:
+        raise InvalidValue("uncond", "a callable when guidance_scale is set", "None")
+    un = network_denoiser(adapter, schedule, teacher, uncond(cond), "teacher (unconditional)")
+    return guided(fn, un, guidance_scale)
+
+
+def check_uncond(guidance_scale: float | None, uncond: Any) -> None:
+    """A distiller with ``guidance_scale`` needs ``uncond`` (``InvalidValue`` otherwise).
+
+    >>> check_uncond(2.0, None)
+    Traceback (most recent call last):
+    ...
+    policyprune.errors.InvalidValue: uncond: expected a callable building the unconditional \
+cond when guidance_scale=2.0, got None
+    """
+    if guidance_scale is not None and uncond is None:
+        raise InvalidValue(
+            "uncond",
+            f"a callable building the unconditional cond when guidance_scale={guidance_scale}",
+            "None",
+        )
 
 
 def check_positions(config: Any) -> None:
@@ -178,6 +258,10 @@ def load_distiller(
 
 __all__ = [
     "ConfigDict",
+    "SeededGenerators",
+    "check_uncond",
+    "network_denoiser",
+    "teacher_denoiser",
     "check_batch",
     "check_positions",
     "eval_mode",

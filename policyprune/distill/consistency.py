@@ -77,9 +77,9 @@ from ..errors import InvalidType, InvalidValue, check_int
 from ..errors import is_real as _is_real
 from ..sampling import ConsistencySampler, check_kinds
 from ..sampling.schedules import Schedule
-from ..sampling.solvers import get_solver, guided
+from ..sampling.solvers import get_solver
 from ..train import UNSET, fit, resume_path
-from .common import eval_mode, mix_seed, rank, unwrap
+from .common import SeededGenerators, check_uncond, eval_mode, teacher_denoiser, unwrap
 from .config import DistillConfig
 
 FORMAT = "policyprune.distill/1"
@@ -295,11 +295,7 @@ class ConsistencyDistiller:
         self.adapter = get_adapter(teacher) if adapter is None else adapter
         check_kinds(self.adapter, schedule)
         check_same_io(self.adapter, teacher, unwrap(student))
-        if config.guidance_scale is not None and uncond is None:
-            raise ValueError(
-                f"uncond: expected a callable building the unconditional cond when "
-                f"guidance_scale={config.guidance_scale}, got None"
-            )
+        check_uncond(config.guidance_scale, uncond)
         self.user_config = config
         self.config = config.resolve(schedule)
         self.teacher = teacher
@@ -318,7 +314,7 @@ class ConsistencyDistiller:
         self.step = 0  # update_target() calls
         self.draws = 0  # loss() calls
         self._progress: float | None = None
-        self._generators: dict[torch.device, torch.Generator] = {}
+        self._seeds = SeededGenerators(SEED_MULTIPLIERS)
 
     # ---- properties --------------------------------------------------------------------------
     @property
@@ -414,28 +410,12 @@ class ConsistencyDistiller:
         return raw + (schedule.clip(raw) - raw).detach()  # type: ignore[attr-defined]
 
     def _teacher_denoiser(self, cond: Conditioning) -> Callable[[Tensor, Any], Tensor]:
-        def make(prepared: Conditioning) -> Callable[[Tensor, Any], Tensor]:
-            def denoise(x: Tensor, n: Any) -> Tensor:
-                n = torch.as_tensor(n, device=x.device)
-                if n.ndim == 0:
-                    n = n.expand(x.shape[0])
-                out = self.adapter.denoise_prepared(self.teacher, x, self._time(n, x), prepared)
-                return check_denoiser_output(x, out, "teacher")  # (B, ...)
-
-            return denoise
-
-        fn = make(self.adapter.prepare_condition(self.teacher, cond))
-        if self.config.guidance_scale is not None:
-            assert self.uncond is not None
-            un = make(self.adapter.prepare_condition(self.teacher, self.uncond(cond)))
-            fn = guided(fn, un, self.config.guidance_scale)
-        return fn
+        return teacher_denoiser(
+            self.adapter, self.schedule, self.teacher, cond, self.config.guidance_scale, self.uncond
+        )
 
     def _generator(self, device: torch.device) -> torch.Generator:
-        gen = self._generators.get(device)
-        if gen is None:
-            gen = self._generators[device] = torch.Generator(device=device)
-        gen.manual_seed(mix_seed(self.config.seed, rank(), self.draws, SEED_MULTIPLIERS))
+        gen = self._seeds(device, self.config.seed, self.draws)
         self.draws += 1
         return gen
 

@@ -74,7 +74,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ..adapter import Adapter, Conditioning, check_denoiser_output, get_adapter
+from ..adapter import Adapter, Conditioning, get_adapter
 from ..errors import (
     InvalidType,
     InvalidValue,
@@ -85,16 +85,17 @@ from ..errors import (
 )
 from ..sampling.samplers import DDIMSampler, EDMSampler, Sampler, check_kinds
 from ..sampling.schedules import DiscreteSchedule, EDMSchedule, Schedule
-from ..sampling.solvers import guided
 from .common import (
     ConfigDict,
+    SeededGenerators,
     check_batch,
     check_positions,
+    check_uncond,
     eval_mode,
     load_distiller,
-    mix_seed,
-    rank,
+    network_denoiser,
     save_distiller,
+    teacher_denoiser,
     world_size,
 )
 from .config import DistillConfig
@@ -400,13 +401,7 @@ class DistributionMatchingDistiller:
             )
         self.adapter = get_adapter(teacher) if adapter is None else adapter
         check_kinds(self.adapter, schedule)
-        if config.guidance_scale is not None and uncond is None:
-            raise InvalidValue(
-                "uncond",
-                f"a callable building the unconditional cond when "
-                f"guidance_scale={config.guidance_scale}",
-                "None",
-            )
+        check_uncond(config.guidance_scale, uncond)
         self.user_config = config
         self.config = config.resolve(schedule)
         self.teacher = teacher
@@ -427,7 +422,7 @@ class DistributionMatchingDistiller:
         #: detached parts of the last :meth:`loss`: ``fake``, and on generator steps
         #: ``generator`` (the DMD surrogate) and ``anchor``.
         self.last: dict[str, Tensor] = {}
-        self._generators: dict[torch.device, torch.Generator] = {}
+        self._seeds = SeededGenerators(SEED_MULTIPLIERS)
 
     # ---- public helpers ----------------------------------------------------------------------
     def param_groups(self, lr_generator: float, lr_fake: float) -> list[dict[str, Any]]:
@@ -466,27 +461,15 @@ class DistributionMatchingDistiller:
         )
 
     # ---- network calls -----------------------------------------------------------------------
-    def _time(self, n: Tensor, like: Tensor) -> Tensor:
-        return self.schedule.t_model(n, device=like.device, dtype=like.dtype)  # (B,)
-
     def _denoiser(
         self, net: nn.Module, cond: Conditioning, who: str
     ) -> Callable[[Tensor, Tensor], Tensor]:
-        prepared = self.adapter.prepare_condition(net, cond)
-
-        def denoise(x: Tensor, n: Tensor) -> Tensor:
-            out = self.adapter.denoise_prepared(net, x, self._time(n, x), prepared)
-            return check_denoiser_output(x, out, who)  # (B, ...)
-
-        return denoise
+        return network_denoiser(self.adapter, self.schedule, net, cond, who)
 
     def _teacher_denoiser(self, cond: Conditioning) -> Callable[[Tensor, Tensor], Tensor]:
-        fn = self._denoiser(self.teacher, cond, "teacher")
-        if self.config.guidance_scale is not None:
-            assert self.uncond is not None
-            un = self._denoiser(self.teacher, self.uncond(cond), "teacher (unconditional)")
-            fn = guided(fn, un, self.config.guidance_scale)
-        return fn
+        return teacher_denoiser(
+            self.adapter, self.schedule, self.teacher, cond, self.config.guidance_scale, self.uncond
+        )
 
     def _x0(self, out: Tensor, x_t: Tensor, n: Tensor) -> Tensor:
         """Unclipped x0 implied by a raw output at positions ``n`` (B,)."""
@@ -517,11 +500,7 @@ class DistributionMatchingDistiller:
         return (out - target).pow(2).mean()
 
     def _generator_rng(self, device: torch.device) -> torch.Generator:
-        gen = self._generators.get(device)
-        if gen is None:
-            gen = self._generators[device] = torch.Generator(device=device)
-        gen.manual_seed(mix_seed(self.config.seed, rank(), self.draws, SEED_MULTIPLIERS))
-        return gen
+        return self._seeds(device, self.config.seed, self.draws)
 
     def generate(
         self, cond: Conditioning, noise: Tensor, step_noise: Tensor | None = None

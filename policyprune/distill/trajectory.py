@@ -67,20 +67,22 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ..adapter import Adapter, Conditioning, check_denoiser_output, get_adapter
+from ..adapter import Adapter, Conditioning, get_adapter
 from ..errors import InvalidType, InvalidValue, check_choice, check_int, check_real, check_type
 from ..sampling.samplers import DDIMSampler, check_kinds
 from ..sampling.schedules import DiscreteSchedule, Schedule
-from ..sampling.solvers import SOLVERS, STOCHASTIC, get_solver, guided
+from ..sampling.solvers import SOLVERS, STOCHASTIC, get_solver
 from .common import (
     ConfigDict,
+    SeededGenerators,
     check_batch,
     check_positions,
+    check_uncond,
     eval_mode,
     load_distiller,
-    mix_seed,
-    rank,
+    network_denoiser,
     save_distiller,
+    teacher_denoiser,
     world_size,
 )
 from .config import DistillConfig
@@ -277,13 +279,7 @@ class TrajectoryDistiller:
             )
         self.adapter = get_adapter(teacher) if adapter is None else adapter
         check_kinds(self.adapter, schedule)
-        if config.guidance_scale is not None and uncond is None:
-            raise InvalidValue(
-                "uncond",
-                f"a callable building the unconditional cond when "
-                f"guidance_scale={config.guidance_scale}",
-                "None",
-            )
+        check_uncond(config.guidance_scale, uncond)
         self.user_config = config
         self.config = config.resolve(schedule)
         self.teacher, self.student, self.schedule, self.uncond = teacher, student, schedule, uncond
@@ -295,30 +291,13 @@ class TrajectoryDistiller:
         self.draws = 0  # loss() / trajectories() calls: the random stream's counter
         #: detached parts of the last :meth:`loss`: ``endpoint`` and (rollout) ``steps``
         self.last: dict[str, Tensor] = {}
-        self._generators: dict[torch.device, torch.Generator] = {}
+        self._seeds = SeededGenerators(SEED_MULTIPLIERS)
 
     # ---- helpers -----------------------------------------------------------------------------
     def _rng(self, device: torch.device) -> torch.Generator:
-        gen = self._generators.get(device)
-        if gen is None:
-            gen = self._generators[device] = torch.Generator(device=device)
-        gen.manual_seed(mix_seed(self.config.seed, rank(), self.draws, SEED_MULTIPLIERS))
+        gen = self._seeds(device, self.config.seed, self.draws)
         self.draws += 1
         return gen
-
-    def _denoiser(self, net: nn.Module, cond: Conditioning, who: str) -> Callable[..., Tensor]:
-        prepared = self.adapter.prepare_condition(net, cond)
-
-        def denoise(x: Tensor, n: Any) -> Tensor:
-            t = (
-                self.schedule.t_model(n, device=x.device)
-                if isinstance(n, Tensor)
-                else (x.new_full((x.shape[0],), self.schedule.t_value(n), dtype=torch.long))
-            )
-            out = self.adapter.denoise_prepared(net, x, t, prepared)
-            return check_denoiser_output(x, out, who)  # (B, *A)
-
-        return denoise
 
     def sampler(self) -> DDIMSampler:
         """The student's deterministic DDIM sampler at its positions (exportable)."""
@@ -340,11 +319,9 @@ class TrajectoryDistiller:
         x_data, cond = check_batch(batch)
         rng = self._rng(x_data.device)
         z = torch.randn(x_data.shape, generator=rng, device=x_data.device, dtype=x_data.dtype)
-        fn = self._denoiser(self.teacher, cond, "teacher")
-        if self.config.guidance_scale is not None:
-            assert self.uncond is not None
-            un = self._denoiser(self.teacher, self.uncond(cond), "teacher (unconditional)")
-            fn = guided(fn, un, self.config.guidance_scale)
+        fn = teacher_denoiser(
+            self.adapter, self.schedule, self.teacher, cond, self.config.guidance_scale, self.uncond
+        )
         x = z * self.schedule.init_noise_scale(self.grid[0])
         states = [x]
         with eval_mode(self.teacher):
@@ -358,21 +335,12 @@ class TrajectoryDistiller:
         """One DDIM step of the student (clamp as configured) and its x0 coefficient
         ``c = a_to - b_to a_from / b_from`` (the state's sensitivity to the x0 estimate)."""
         s = self.schedule
-        out = denoise(x, n_from)
+        clip = None
+        if self.config.straight_through and s.clip_sample is not None:
+            lim = s.clip_sample
+            clip = lambda v: _ClampStraightThrough.apply(v, lim)  # noqa: E731
+        x0, eps = s.predict(denoise(x, n_from), x, n_from, self.config.clipped_eps, clip=clip)
         sa, sb = s._noise_coeffs(n_from, x)
-        if s.prediction_type == "epsilon":
-            x0, eps = (x - sb * out) / sa, out
-        elif s.prediction_type == "sample":
-            x0, eps = out, (x - sa * out) / sb
-        else:  # v
-            x0, eps = sa * x - sb * out, sb * x + sa * out
-        if s.clip_sample is not None:
-            if self.config.straight_through:
-                x0 = _ClampStraightThrough.apply(x0, s.clip_sample)
-            else:
-                x0 = x0.clamp(-s.clip_sample, s.clip_sample)
-            if self.config.clipped_eps:
-                eps = (x - sa * x0) / sb
         a, b = s._noise_coeffs(n_to, x)
         return a * x0 + b * eps, a - b * sa / sb
 
@@ -392,7 +360,7 @@ class TrajectoryDistiller:
                 repr(got),
             )
         rng = self._rng(x_data.device)
-        denoise = self._denoiser(self.student, cond, "student")
+        denoise = network_denoiser(self.adapter, self.schedule, self.student, cond, "student")
         idx, pos = self._index, [*self.config.positions, 0]  # type: ignore[misc]
         dims = tuple(range(1, x_data.ndim))
         if self.config.mode == "teacher_forced":

@@ -30,7 +30,7 @@ Example:
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, ClassVar
 
 import torch
@@ -486,7 +486,12 @@ class DiscreteSchedule(Schedule):
         return sb, sa  # v_prediction
 
     def predict(
-        self, model_out: Tensor, x_t: Tensor, n: Positions, clipped_eps: bool = False
+        self,
+        model_out: Tensor,
+        x_t: Tensor,
+        n: Positions,
+        clipped_eps: bool = False,
+        clip: Callable[[Tensor], Tensor] | None = None,
     ) -> tuple[Tensor, Tensor]:
         """``(x0, eps)`` implied by a teacher output at ``n >= 1``; x0 clipped when
         ``clip_sample`` is set.
@@ -496,6 +501,9 @@ class DiscreteSchedule(Schedule):
         ``use_clipped_model_output=True``): eps is re-derived from the clipped x0,
         ``eps = (x_t - a x0) / b``, so the pair is consistent with ``x_t`` again. Without
         clipping (or where it does not bind) both give the same numbers.
+
+        ``clip``: how x0 is clipped where ``clip_sample`` is set (default :meth:`clip`, a clamp;
+        a trainer may pass a clamp with another gradient, e.g. straight-through).
 
         >>> s = DiscreteSchedule.make(100, clip_sample=1.0)
         >>> x, out = torch.full((1, 1), 0.5), torch.full((1, 1), -40.0)
@@ -510,11 +518,13 @@ class DiscreteSchedule(Schedule):
             x0, eps = model_out, (x_t - sa * model_out) / sb
         else:
             x0, eps = sa * x_t - sb * model_out, sb * x_t + sa * model_out
-        if clipped_eps and self.clip_sample is not None:
-            x0 = self.clip(x0)
+        if self.clip_sample is None:
+            return x0, eps
+        x0 = (clip or self.clip)(x0)
+        if clipped_eps:
             # the eps that x_t and the clipped x0 imply (b > 0 at every noisy position)
             return x0, (x_t - sa * x0) / sb
-        return self.clip(x0), eps
+        return x0, eps
 
     def to_x0(self, model_out: Tensor, x_t: Tensor, n: Positions) -> Tensor:
         return self.predict(model_out, x_t, n)[0]
