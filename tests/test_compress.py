@@ -10,6 +10,7 @@ loads, and is right: the student loads from its folder alone, the ONNX graph mat
 
 from __future__ import annotations
 
+import copy
 import json
 
 import numpy as np
@@ -305,3 +306,70 @@ def test_analyze_and_export_take_the_checkpoint_file(tmp_path, capsys):
     other.write_bytes(b"x")
     assert main(["analyze", str(other), "--backend", "torch"]) == 2
     assert "diffusion-policy-workspace" in capsys.readouterr().err
+
+
+@pytest.mark.slow  # a full compress (with the ONNX export) per stand-in
+@pytest.mark.parametrize("name", ["InlineDiT", "TransformerEncoderPolicy"])
+def test_compress_a_model_we_did_not_write(name, tmp_path):
+    """The generic path: a self-written inline-attention DiT and an ``nn.TransformerEncoder``
+    stack (tests/policy_stand_ins.py), no adapter code beyond example inputs, compressed end to
+    end: the student is cut to the scheme, loads back, and its ONNX graph matches torch."""
+    import policy_stand_ins
+
+    from policyprune.compress import CompressConfig, compress
+    from policyprune.inputs import with_example_inputs
+    from policyprune.sampling import DDIMSampler
+    from policyprune.sampling.schedules import DiscreteSchedule
+
+    torch.manual_seed(0)
+    teacher = getattr(policy_stand_ins, name)(depth=4, dim=16, action=3, obs=5).eval()
+    inp = policy_stand_ins.example(batch=2, horizon=8, action=3, obs=5)
+    adapter = with_example_inputs(pp.get_adapter(teacher), inp)
+
+    class Windows:
+        def __len__(self):
+            return 32
+
+        def batch(self, index):
+            g = torch.Generator().manual_seed(int(index[0]))
+            return {
+                "action": torch.rand(len(index), 8, 3, generator=g) * 2 - 1,
+                "cond": {"obs": torch.randn(len(index), 5, generator=g)},
+            }
+
+    schedule = DiscreteSchedule.make(100, clip_sample=1.0)
+    config = CompressConfig(
+        scheme="1:2",
+        nfe=2,
+        prune_steps=3,
+        finetune_steps=2,
+        distill_steps=3,
+        batch_size=8,
+        bank_passes=1,
+        teacher_nfe=10,
+        fidelity_windows=8,
+    )
+    before = {k: v.clone() for k, v in teacher.state_dict().items()}
+    result = compress(teacher, schedule, Windows(), tmp_path / "out", config, adapter=adapter)
+    assert all(torch.equal(before[k], v) for k, v in teacher.state_dict().items())  # untouched
+    ((group, kept),) = result.kept.items()
+    assert len(kept) == 2
+    student, _ = pp.load_pruned(copy.deepcopy(teacher), result.student_dir)
+    sampler = DDIMSampler(
+        student.eval(),
+        adapter,
+        schedule,
+        2,
+        clipped_eps=True,
+        positions=result.sampler["positions"],
+    )
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(str(result.onnx), providers=["CPUExecutionProvider"])
+    g = torch.Generator().manual_seed(3)
+    feeds = {"obs": torch.randn(3, 5, generator=g), "noise": torch.randn(3, 8, 3, generator=g)}
+    (got,) = sess.run(None, {i.name: feeds[i.name].numpy() for i in sess.get_inputs()})
+    with torch.no_grad():
+        want = sampler(feeds["noise"], {"obs": feeds["obs"]})
+    assert np.abs(got - want.numpy()).max() <= 1e-4
+    assert np.isfinite(result.fidelity["mse_student_vs_teacher"])
