@@ -321,9 +321,25 @@ def load_state(
     return _decode(doc["extra"], tensors)
 
 
+def state_digest(module: torch.nn.Module, salt: str = "") -> str:
+    """SHA-256 of ``salt`` and every entry of ``module.state_dict()`` (names and bytes): which
+    weights a saved artefact was made from, checked when work resumes.
+
+    >>> a, b = torch.nn.Linear(2, 2), torch.nn.Linear(2, 2)
+    >>> state_digest(a) == state_digest(a), state_digest(a) == state_digest(b)
+    (True, False)
+    """
+    h = hashlib.sha256(salt.encode())
+    for name, value in module.state_dict().items():
+        h.update(name.encode())
+        h.update(value.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
 __all__ = [
     "FORMAT",
     "Stateful",
+    "state_digest",
     "load_state",
     "read_extra",
     "rng_state",

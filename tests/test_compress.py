@@ -373,3 +373,49 @@ def test_compress_a_model_we_did_not_write(name, tmp_path):
         want = sampler(feeds["noise"], {"obs": feeds["obs"]})
     assert np.abs(got - want.numpy()).max() <= 1e-4
     assert np.isfinite(result.fidelity["mse_student_vs_teacher"])
+
+
+def test_a_folder_started_with_another_teacher_is_refused(tmp_path):
+    from policyprune.adapters.dpt import TransformerForDiffusion
+    from policyprune.compress import CompressConfig, compress
+    from policyprune.sampling.schedules import DiscreteSchedule
+
+    class Windows:
+        def __len__(self):
+            return 16
+
+        def batch(self, index):
+            n = len(index)
+            return {"action": torch.zeros(n, 8, 2), "cond": {"cond": torch.zeros(n, 2, 4)}}
+
+    def teacher(seed):
+        torch.manual_seed(seed)
+        return TransformerForDiffusion(
+            2,
+            2,
+            horizon=8,
+            n_obs_steps=2,
+            cond_dim=4,
+            n_layer=2,
+            n_head=2,
+            n_emb=16,
+            causal_attn=True,
+        ).eval()
+
+    cfg = CompressConfig(
+        scheme="1:2",
+        nfe=1,
+        prune_steps=1,
+        finetune_steps=0,
+        distill_steps=1,
+        batch_size=4,
+        bank_passes=1,
+        teacher_nfe=10,
+        fidelity_windows=4,
+    )
+    schedule = DiscreteSchedule.make(100, clip_sample=1.0)
+    compress(teacher(0), schedule, Windows(), tmp_path / "o", cfg, export_onnx=False)
+    with pytest.raises(ValueError, match="another teacher|other weights"):
+        compress(teacher(1), schedule, Windows(), tmp_path / "o", cfg, export_onnx=False)
+    # the same teacher resumes (nothing left to do)
+    compress(teacher(0), schedule, Windows(), tmp_path / "o", cfg, export_onnx=False)

@@ -72,13 +72,9 @@ def sampler_fingerprint(sampler: nn.Module) -> str:
     >>> sampler_fingerprint(a) == sampler_fingerprint(a), sampler_fingerprint(a) == sampler_fingerprint(b)
     (True, False)
     """
-    import hashlib
+    from policyprune.checkpoint import state_digest
 
-    h = hashlib.sha256(f"{type(sampler).__name__}:{getattr(sampler, 'nfe', None)}".encode())
-    for name, value in sampler.state_dict().items():
-        h.update(name.encode())
-        h.update(value.detach().cpu().contiguous().numpy().tobytes())
-    return h.hexdigest()
+    return state_digest(sampler, f"{type(sampler).__name__}:{getattr(sampler, 'nfe', None)}")
 
 
 def export_sampler(sampler: nn.Module, path: str | os.PathLike) -> dict[str, Any]:

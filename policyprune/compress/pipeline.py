@@ -280,9 +280,20 @@ distils with TrajectoryDistiller (DDPM-style teachers)
     seconds: dict[str, float] = {}
 
     # ---- plan --------------------------------------------------------------------------------
+    from ..checkpoint import state_digest
+
     plan_path = out / "plan.json"
+    teacher_sha = state_digest(teacher)
     if plan_path.is_file():
         plan = json.loads(plan_path.read_text())
+        if plan.get("teacher_sha256") != teacher_sha:
+            # the pruned model, bank and student in this folder were made from other weights
+            raise InvalidValue(
+                f"{out}",
+                "the teacher this folder was started with (or a new folder)",
+                f"a teacher with other weights (sha256 {teacher_sha[:12]}, folder: "
+                f"{str(plan.get('teacher_sha256'))[:12]})",
+            )
         if plan.get("config") != config.to_dict():
             raise InvalidValue(
                 f"{out}",
@@ -291,6 +302,7 @@ distils with TrajectoryDistiller (DDPM-style teachers)
             )
     else:
         plan = _plan(config, lambda: _measure(teacher, adapter, schedule, windows, config))
+        plan["teacher_sha256"] = teacher_sha
         _write_json(plan_path, plan)
     say(
         f"plan: {plan['prune_steps']} gate + {plan['finetune_steps']} fine-tune + "
