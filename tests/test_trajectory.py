@@ -309,9 +309,18 @@ def test_bank_build_resumes_to_the_same_numbers_and_is_the_teachers_sampler(tmp_
     with torch.no_grad():
         out = ref(whole["noise"], whole["cond"])
     assert torch.equal(out, whole["trajectory"][:, -1])
-    # a distiller on another grid refuses the bank
+    # a distiller on another grid refuses the bank, and so does another teacher
     with pytest.raises(InvalidValue, match="grid"):
         build_bank(distiller(20), windows, tmp_path / "a", passes=2, chunk=4)
+    other = TrajectoryDistiller(
+        _tiny(7).eval(),
+        _tiny(3),
+        gmm.schedule(),
+        gmm.GMMAdapter(),
+        TrajectoryConfig(nfe=2, teacher_nfe=10),
+    )
+    with pytest.raises(InvalidValue, match="other weights"):
+        build_bank(other, windows, tmp_path / "a", passes=2, chunk=4)
 
 
 def test_bank_batches_resume_where_they_stopped_and_train_the_student():

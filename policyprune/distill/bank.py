@@ -105,9 +105,18 @@ def build_bank(
     if n < 1:
         raise InvalidValue("windows", "at least one training window", "0")
     chunks = [(p, c) for p in range(passes) for c in range((n + chunk - 1) // chunk)]
+    from ..checkpoint import state_digest
+
     meta_path = out / "bank.json"
+    teacher_sha = state_digest(d.teacher)
     if meta_path.is_file():
         saved = json.loads(meta_path.read_text())
+        if saved.get("teacher_sha256", teacher_sha) != teacher_sha:  # absent: an older bank
+            raise InvalidValue(
+                f"bank {out}",
+                "trajectories of this teacher (another teacher builds another bank)",
+                f"a bank of other weights (sha256 {str(saved['teacher_sha256'])[:12]})",
+            )
         if saved.get("grid") != d.grid:
             raise InvalidValue(
                 f"bank {out}",
@@ -136,6 +145,7 @@ def build_bank(
             "format": FORMAT,
             "config": d.user_config.to_dict(),
             "grid": d.grid,
+            "teacher_sha256": teacher_sha,
             "passes": passes,
             "windows": n,
             "chunk": chunk,
