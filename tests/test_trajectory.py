@@ -342,3 +342,27 @@ def test_bank_batches_resume_where_they_stopped_and_train_the_student():
     draws = d.draws
     loss = d.loss(batch)
     assert torch.isfinite(loss) and d.draws == draws + 1  # no teacher solve drew noise
+
+
+def test_condition_windows_bank_equals_the_demonstration_bank_of_the_same_conditions(tmp_path):
+    # on-policy labels: windows with no demonstrated action give the same trajectories as
+    # demonstration windows of the same conditions (the teacher never reads the action)
+    from policyprune.distill.bank import ConditionWindows, build_bank, concat_banks
+
+    windows = _Windows(6)
+    demo = build_bank(_make(TrajectoryConfig(nfe=2, teacher_nfe=10)), windows, tmp_path / "a")
+    bare = ConditionWindows({"c": windows.c}, action_shape=(2,))
+    onpolicy = build_bank(_make(TrajectoryConfig(nfe=2, teacher_nfe=10)), bare, tmp_path / "b")
+    for k in ("noise", "trajectory"):
+        assert torch.equal(demo[k], onpolicy[k])
+    mix = concat_banks([demo, onpolicy], repeats=[1, 2])
+    assert mix["trajectory"].shape[0] == 18
+    assert torch.equal(mix["cond"]["c"][12:], onpolicy["cond"]["c"])
+    with pytest.raises(InvalidValue, match="repeats"):
+        concat_banks([demo, onpolicy], repeats=[1])
+    with pytest.raises(InvalidValue, match="conditions"):
+        concat_banks([demo, {**onpolicy, "cond": {"other": onpolicy["cond"]["c"]}}])
+    with pytest.raises(InvalidValue, match="finite"):
+        ConditionWindows({"c": torch.full((2, 1), float("nan"))}, (2,))
+    with pytest.raises(InvalidValue, match="one leading size"):
+        ConditionWindows({"c": torch.zeros(2, 1), "d": torch.zeros(3, 1)}, (2,))

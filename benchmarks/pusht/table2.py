@@ -99,7 +99,8 @@ LATENCY_REPEATS = 50
 _PREFIX = {"learned": "lightdp", "svd": "svd", "first": "first"}
 _METHOD = {"cd": "cm", "dmd": "dmd", "traj": "traj"}
 #: the parts of a student's cost (``student.json`` ``cpu_minutes``) a row's total sums
-_CPU_PARTS = ("stage1", "distill", "bank_shared")
+#: (``onpolicy``: the DAgger rounds' rollouts, labels and training, :mod:`.onpolicy`)
+_CPU_PARTS = ("stage1", "distill", "bank_shared", "onpolicy")
 
 
 # ---- bootstrap --------------------------------------------------------------------------------
@@ -157,16 +158,28 @@ def bootstrap_retention(
 
 
 # ---- students ---------------------------------------------------------------------------------
-def cell_name(selection: str, scheme: str, kind: str, nfe: int, seed: int | None = None) -> str:
-    """``lightdp-4-8-cm4`` style names; ``seed``: a ``@seed<k>`` suffix.
+def cell_name(
+    selection: str,
+    scheme: str,
+    kind: str,
+    nfe: int,
+    seed: int | None = None,
+    variant: str | None = None,
+) -> str:
+    """``lightdp-4-8-cm4`` style names; ``variant``: a ``-<variant>`` suffix (a student trained
+    further, e.g. ``dagger``: :mod:`benchmarks.pusht.onpolicy`); ``seed``: a ``@seed<k>`` suffix.
 
-    >>> cell_name("first", "4:8", "dmd", 1)
-    'first-4-8-dmd1'
+    >>> cell_name("first", "4:8", "dmd", 1), cell_name("learned", "4:8", "traj", 4, 1, "dagger")
+    ('first-4-8-dmd1', 'lightdp-4-8-traj4-dagger@seed1')
     """
     check_choice("selection", selection, tuple(_PREFIX))
     check_choice("kind", kind, tuple(_METHOD))
+    if variant is not None and (not isinstance(variant, str) or not variant.isalnum()):
+        raise InvalidValue("variant", "an alphanumeric name", repr(variant))
     n, m = _scheme(scheme)
     name = f"{_PREFIX[selection]}-{n}-{m}-{_METHOD[kind]}{nfe}"
+    if variant:
+        name += f"-{variant}"
     return name if seed is None else f"{name}@seed{seed}"
 
 
@@ -256,7 +269,12 @@ def plan_cells(student_dirs: Sequence[Path]) -> list[Cell]:
         seed = int(info["training_seed"])
         for k in info["nfes"]:
             name = cell_name(
-                info["selection"], info["scheme"], info["kind"], k, None if seed == 0 else seed
+                info["selection"],
+                info["scheme"],
+                info["kind"],
+                k,
+                None if seed == 0 else seed,
+                info.get("variant"),
             )
             if name in seen:
                 raise InvalidValue(
@@ -468,6 +486,8 @@ def _method(cell: Cell, depth: int) -> str:
     info = cell.info
     n, m = _scheme(info["scheme"])
     k = {"cd": "CM", "dmd": "DMD", "traj": "TRAJ"}[cell.kind]
+    if info.get("variant") == "dagger":
+        k += " + DAgger"
     if info["selection"] == "learned":
         return f"DP-T-D{depth}/{n}-{m} {k}"
     what = {"first": "first-N truncation", "svd": "SVD-score selection"}[info["selection"]]

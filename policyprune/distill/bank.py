@@ -181,6 +181,77 @@ def bank_cpu_minutes(out: str | os.PathLike) -> float | None:
     return meta["build_seconds"] / 60 * meta["threads"]
 
 
+class ConditionWindows:
+    """Windows with conditions and no demonstrated actions, for :func:`build_bank`: the teacher's
+    trajectories need only the condition and the action's shape. Use it to label states a
+    student visits itself (on-policy / DAgger data), which have no demonstration.
+
+    >>> w = ConditionWindows({"cond": torch.ones(3, 2, 4)}, action_shape=(8, 2))
+    >>> len(w), w.batch(np.array([0, 2]))["action"].shape
+    (3, torch.Size([2, 8, 2]))
+    """
+
+    def __init__(self, cond: dict[str, Tensor], action_shape: tuple[int, ...]) -> None:
+        if not isinstance(cond, dict) or not cond:
+            raise InvalidValue("cond", "a non-empty dict of tensors", type(cond).__name__)
+        sizes = {k: v.shape[0] for k, v in cond.items() if isinstance(v, Tensor)}
+        if len(sizes) != len(cond) or len(set(sizes.values())) != 1:
+            raise InvalidValue("cond", "tensors with one leading size", repr(sizes))
+        for k, v in cond.items():
+            if v.is_floating_point() and not bool(torch.isfinite(v).all()):
+                raise InvalidValue(f"cond[{k!r}]", "finite values", "NaN or inf")
+        self.cond, self.action_shape = cond, tuple(int(a) for a in action_shape)
+        self.n = next(iter(sizes.values()))
+
+    def __len__(self) -> int:
+        return self.n
+
+    def batch(self, index: np.ndarray) -> dict[str, Any]:
+        idx = torch.as_tensor(np.asarray(index), dtype=torch.long)
+        first = next(iter(self.cond.values()))
+        action = torch.zeros((len(idx), *self.action_shape), dtype=torch.float32)
+        if first.is_floating_point():
+            action = action.to(first.dtype)
+        return {"action": action, "cond": {k: v[idx] for k, v in self.cond.items()}}
+
+
+def concat_banks(banks: list[dict[str, Any]], repeats: list[int] | None = None) -> dict[str, Any]:
+    """One bank of several (same condition names and shapes), bank ``i`` repeated
+    ``repeats[i]`` times: its weight in :class:`BankBatches`' passes.
+
+    >>> a = {"cond": {"c": torch.zeros(2, 1)}, "noise": torch.zeros(2, 3),
+    ...      "trajectory": torch.zeros(2, 4, 3)}
+    >>> concat_banks([a, a], repeats=[1, 3])["noise"].shape
+    torch.Size([8, 3])
+    """
+    if not banks:
+        raise InvalidValue("banks", "at least one bank", "[]")
+    repeats = [1] * len(banks) if repeats is None else list(repeats)
+    if len(repeats) != len(banks):
+        raise InvalidValue("repeats", f"{len(banks)} ints (one per bank)", repr(repeats))
+    for i, r in enumerate(repeats):
+        check_int(f"repeats[{i}]", r, low=1)
+    names = sorted(banks[0]["cond"])
+    for i, b in enumerate(banks):
+        if sorted(b["cond"]) != names:
+            raise InvalidValue(f"banks[{i}]", f"the conditions {names}", repr(sorted(b["cond"])))
+        if b["trajectory"].shape[1:] != banks[0]["trajectory"].shape[1:]:
+            raise InvalidValue(
+                f"banks[{i}]",
+                f"trajectories shaped (N, {tuple(banks[0]['trajectory'].shape[1:])})",
+                tuple(b["trajectory"].shape),
+            )
+
+    def cat(get: Callable[[dict[str, Any]], Tensor]) -> Tensor:
+        return torch.cat([get(b) for b, r in zip(banks, repeats) for _ in range(r)])
+
+    return {
+        "cond": {k: cat(lambda b, k=k: b["cond"][k]) for k in names},
+        "noise": cat(lambda b: b["noise"]),
+        "trajectory": cat(lambda b: b["trajectory"]),
+    }
+
+
 class BankBatches:
     """Re-iterable random batches of a bank (one pass = ``N // batch_size`` batches), shaped like
     the distiller's batches: ``action`` (the teacher's endpoint), ``cond``, ``noise`` and
@@ -219,4 +290,11 @@ class BankBatches:
         self.epoch = int(state["epoch"])
 
 
-__all__ = ["BankBatches", "bank_cpu_minutes", "bank_name", "build_bank"]
+__all__ = [
+    "BankBatches",
+    "ConditionWindows",
+    "bank_cpu_minutes",
+    "bank_name",
+    "build_bank",
+    "concat_banks",
+]
