@@ -1,8 +1,10 @@
 """Deployment: whole-sampler export to ONNX Runtime and Core ML, with parity checks.
 
-``export(sampler, path, format="onnx" | "coreml")`` wraps a K-step sampler as one module with
+``export(sampler, path, format="onnx" | "coreml", loop=False)`` wraps a K-step sampler as one module with
 tensor-only inputs (conditioning tensors, initial noise, step noise when the sampler re-noises),
-writes it atomically and checks it against torch. onnx / onnxruntime / coremltools are imported
+writes it atomically and checks it against torch; ``loop=True`` (ONNX) traces one step and
+runs it in an ONNX ``Loop`` (:mod:`.loop`); :func:`quantize_onnx` makes fp16 / int8 copies of
+an exported graph with their error reported (:mod:`.quantize`). onnx / onnxruntime / coremltools are imported
 only by the functions that use them.
 
 Example:
@@ -18,9 +20,11 @@ Example:
 from __future__ import annotations
 
 from .api import FORMATS, ExportResult, export
+from .loop import LoopStepGraph, export_loop_onnx, run_loop
 from .coreml import CoreMLSpec, coreml_spec, coreml_unavailable_reason, export_coreml
 from .onnx import ExportError, OnnxSpec, TensorInfo, export_onnx, onnx_spec, ort_session
 from .parity import Parity, ParityError, check_parity
+from .quantize import QuantizeResult, calibration_feeds, quantize_onnx
 from .wrap import DenoiserGraph, PrepareGraph, SamplerGraph, TensorCall
 
 __all__ = [
@@ -29,19 +33,25 @@ __all__ = [
     "DenoiserGraph",
     "ExportError",
     "ExportResult",
+    "LoopStepGraph",
     "OnnxSpec",
     "Parity",
     "ParityError",
     "PrepareGraph",
+    "QuantizeResult",
     "SamplerGraph",
     "TensorCall",
     "TensorInfo",
+    "calibration_feeds",
     "check_parity",
     "coreml_spec",
     "coreml_unavailable_reason",
     "export",
     "export_coreml",
+    "export_loop_onnx",
     "export_onnx",
     "onnx_spec",
     "ort_session",
+    "quantize_onnx",
+    "run_loop",
 ]

@@ -25,7 +25,7 @@ from ..atomic import atomic_path, check_output_path
 from ..errors import InvalidValue
 from ..inputs import EXAMPLE_INPUTS_HINT, check_example_inputs
 from .coreml import CoreMLSpec, coreml_unavailable_reason, export_coreml, load_coreml
-from .onnx import ExportError, OnnxSpec, export_onnx, ort_session, run_session
+from .onnx import ExportError, OnnxSpec, export_onnx, onnx_spec, ort_session, run_session
 from .parity import TOLERANCE, Parity, check_parity
 from .wrap import SamplerGraph
 
@@ -94,6 +94,34 @@ def _onnx(
         if strict:
             parity.check(f"ONNX export to {path}")
     return dataclasses.replace(spec, path=str(path)), parity, "onnxruntime CPU vs torch"
+
+
+def _onnx_loop(
+    sampler: nn.Module,
+    cond: Conditioning | None,
+    path: Path,
+    draws: int,
+    tol: float,
+    strict: bool,
+    optimize: bool,
+    opset: int | None,
+) -> tuple[OnnxSpec, Parity, str, SamplerGraph]:
+    from .loop import export_loop_onnx
+
+    with atomic_path(path, "ONNX path") as tmp:
+        try:
+            graph = export_loop_onnx(sampler, tmp, cond, optimize=optimize, opset=opset)
+        except NotImplementedError as err:
+            raise InvalidValue("loop", "a sampler with a loop form", "True", str(err)) from err
+        session = ort_session(tmp, threads=1)
+        parity = check_parity(
+            graph, lambda feeds: run_session(session, feeds), draws=draws, tol=tol
+        )
+        if strict:
+            parity.check(f"ONNX loop export to {path}")
+        spec = onnx_spec(tmp)
+    note = "onnxruntime CPU vs torch; the steps as an ONNX Loop over one step graph"
+    return dataclasses.replace(spec, path=str(path)), parity, note, graph
 
 
 def _coreml(
@@ -180,6 +208,7 @@ def export(
     optimize: bool = True,
     opset: int | None = None,
     deployment_target: str = "iOS16",
+    loop: bool = False,
 ) -> ExportResult:
     """Export a whole sampler (all its K steps) as one graph with tensor-only inputs.
 
@@ -201,6 +230,10 @@ def export(
             example conditioning and its ``sample`` must have the sampler's action shape.
         precision: ``"fp32"`` (ONNX; Core ML option) or ``"fp16"`` (Core ML default).
         tol: max abs error allowed (default 1e-4 for FP32, 5e-2 for FP16).
+        loop: ONNX only: the steps as an ONNX ``Loop`` over one traced step graph
+            (:mod:`policyprune.deploy.loop`) instead of unrolled, so export time and file size
+            do not grow with the steps (a 100-step DDPM teacher exports in seconds); same
+            inputs and output.
 
     Usage (it traces and converts, seconds, so it is not run here):
     ``export(sampler, "policy.onnx").parity.max_abs_err``. Arguments are checked before
@@ -221,6 +254,10 @@ def export(
     precision = precision or ("fp32" if format == "onnx" else "fp16")
     if format == "onnx" and precision != "fp32":
         raise ValueError(f"precision: ONNX export is fp32 only, got {precision!r}")
+    if not isinstance(loop, bool):
+        raise TypeError(f"loop: expected a bool, got {type(loop).__name__}")
+    if loop and format != "onnx":
+        raise ValueError(f"loop: the loop export is ONNX only, got format {format!r}")
     tol = TOLERANCE[precision] if tol is None else tol
     action_shape = None
     if example_inputs is not None:
@@ -234,6 +271,14 @@ def export(
                 f"shape {tuple(example_inputs.sample.shape)}",
             )
         cond = example_inputs.cond if cond is None else cond
+    if loop:
+        if example_inputs is not None:
+            raise ValueError("loop: example_inputs is not supported with loop=True (pass cond=)")
+        start = time.perf_counter()
+        spec, parity, note, graph = _onnx_loop(
+            sampler, cond, out, parity_draws, tol, strict, optimize, opset
+        )
+        return ExportResult(out, format, spec, parity, graph.nfe, time.perf_counter() - start, note)
     try:
         graph = SamplerGraph(sampler, cond, action_shape)
     except NotImplementedError as err:  # the adapter cannot build inputs: say what to pass

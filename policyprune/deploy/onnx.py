@@ -123,7 +123,9 @@ def root_cause(err: BaseException) -> str:
 def _dynamic_shapes(graph: GraphModule, batch: Any) -> tuple[tuple[dict[int, Any], ...]]:
     # The wrappers take ``*inputs``: torch.export wants one spec per positional tensor,
     # nested under the single varargs parameter.
-    return (tuple({graph.batch_axes[n]: batch} for n in graph.input_names),)
+    # (an input whose batch axis is None, e.g. a loop step's constants row, stays static)
+    axes = [graph.batch_axes[n] for n in graph.input_names]
+    return (tuple({} if a is None else {a: batch} for a in axes),)
 
 
 def export_onnx(

@@ -35,7 +35,7 @@ Example:
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
@@ -166,6 +166,39 @@ class Sampler(nn.Module):
     def extra_repr(self) -> str:
         return f"nfe={self.nfe}, schedule={self.schedule!r}"
 
+    # ---- loop form: one step applied K times (policyprune.deploy.loop exports it as a graph
+    # loop, so export time and graph size do not grow with the steps) ----------------------
+    @property
+    def loop_init_scale(self) -> float:
+        """The factor on the initial noise before the first step."""
+        return float(getattr(self, "_init_scale", 1.0))
+
+    def loop_table(self) -> Tensor:
+        """``(nfe, C)`` float64 per-step constants: row ``k`` is what :meth:`loop_step` needs
+        at step ``k``. Raises ``NotImplementedError`` for a sampler with no loop form."""
+        raise NotImplementedError(
+            f"{type(self).__name__} has no loop form (loop_table / loop_step); export it "
+            "unrolled (loop=False)"
+        )
+
+    def loop_step(
+        self,
+        x: Tensor,
+        row: Tensor,
+        noise: Tensor | None,
+        denoise: Callable[[Tensor, Tensor], Tensor],
+    ) -> Tensor:
+        """Step ``k``: ``x`` (B, *A) -> the next state; ``row`` = ``loop_table()[k]`` (C,),
+        ``noise`` the step's fresh noise (zeros at the last step; ``None`` for a sampler
+        without step noise), ``denoise(x, t)`` the network at model times ``t`` (B,).
+        ``nfe`` steps from ``noise * loop_init_scale`` give :meth:`forward`'s output."""
+        raise NotImplementedError(f"{type(self).__name__} has no loop form")
+
+    def _loop_time(self, value: Tensor, like: Tensor) -> Tensor:
+        # a (B,) model time from a table entry: int64 DDPM timesteps, else the sample's dtype
+        t = value.expand(like.shape[0])
+        return t.long() if self._long_time else t.to(like.dtype)
+
 
 class ConsistencySampler(Sampler):
     """Multistep consistency sampling: ``x0 = f(x_t, t)``, re-noise to the next time, repeat.
@@ -294,6 +327,29 @@ class ConsistencySampler(Sampler):
             x = a * x0 + b * self._step_noise(step_noise, i, x0)  # (B, *A) at the next time
         raise AssertionError("unreachable")
 
+    def loop_table(self) -> Tensor:
+        """Rows ``(t, c_skip, c_out, a_next, b_next, eps_a, eps_b)``; the last step's
+        ``(a_next, b_next) = (1, 0)`` returns x0 itself."""
+        rows = []
+        for i, (t, c_skip, c_out, a, b) in enumerate(self._steps):
+            ea, eb = self._eps_coeffs[i] if self._eps_coeffs else (0.0, 1.0)
+            rows.append([float(t), c_skip, c_out, a, b, ea, eb])
+        rows[-1][3:5] = [1.0, 0.0]
+        return torch.tensor(rows, dtype=torch.float64)
+
+    def loop_step(
+        self,
+        x: Tensor,
+        row: Tensor,
+        noise: Tensor | None,
+        denoise: Callable[[Tensor, Tensor], Tensor],
+    ) -> Tensor:
+        raw = denoise(x, self._loop_time(row[0], x))  # (B, *A)
+        if self._eps_coeffs:
+            raw = self.schedule.clip(row[5] * x + row[6] * raw)  # type: ignore[attr-defined]
+        x0 = row[1] * x + row[2] * raw  # (B, *A)
+        return x0 * row[3] + row[4] * (noise if noise is not None else torch.zeros_like(x0))
+
 
 def _check_positions(positions: Sequence[int], schedule: Schedule) -> list[int]:
     """``positions`` as a list of ints, strictly decreasing, in ``[1, num_steps]``."""
@@ -362,6 +418,30 @@ class _ODESampler(Sampler):
     def network_calls(self) -> int:
         """``nfe`` steps of ``solver.calls`` each, but the last (Heun's is an Euler step)."""
         return self.nfe * self.solver.calls - (self.solver.calls - 1)
+
+    def loop_table(self) -> Tensor:
+        """Rows ``(n_from, n_to)``: the solver's step between two path positions. Multistep
+        solvers (DPM-Solver++(2M) carries the previous x0) have no loop form."""
+        kind = type(self.solver)
+        if kind.solve is not ODESolver.solve or kind.solve_states is not ODESolver.solve_states:
+            return super().loop_table()
+        return torch.tensor(list(zip(self._path[:-1], self._path[1:])), dtype=torch.float64)
+
+    def loop_step(
+        self,
+        x: Tensor,
+        row: Tensor,
+        noise: Tensor | None,
+        denoise: Callable[[Tensor, Tensor], Tensor],
+    ) -> Tensor:
+        schedule, b = self.schedule, x.shape[0]
+
+        def at(x: Tensor, n: Tensor) -> Tensor:
+            t = schedule.t_model(n, device=x.device, dtype=x.dtype)
+            return denoise(x, t if t.dtype == torch.long else t.to(x.dtype))
+
+        n_from, n_to = row[0].long().expand(b), row[1].long().expand(b)
+        return self.solver.step(at, schedule, x, n_from, n_to)  # (B, *A)
 
     def extra_repr(self) -> str:
         return super().extra_repr() + f", solver={self.solver!r}"
@@ -441,6 +521,32 @@ class DDIMSampler(_ODESampler):
             if i < last:
                 x = x + std * self._step_noise(step_noise, i, x)  # (B, *A)
         return x
+
+    def loop_table(self) -> Tensor:
+        """ODE rows ``(n_from, n_to)``; with ``eta > 0`` rows ``(t, n, a_prev, c_eps, std)``
+        (the last step's std is unused: its noise is zeros)."""
+        if not self.needs_step_noise:
+            return super().loop_table()
+        rows = [
+            [float(t), float(n), a, c, sd] for (t, a, c, sd), n in zip(self._steps, self.positions)
+        ]
+        return torch.tensor(rows, dtype=torch.float64)
+
+    def loop_step(
+        self,
+        x: Tensor,
+        row: Tensor,
+        noise: Tensor | None,
+        denoise: Callable[[Tensor, Tensor], Tensor],
+    ) -> Tensor:
+        if not self.needs_step_noise:
+            return super().loop_step(x, row, noise, denoise)
+        assert isinstance(self.schedule, DiscreteSchedule) and noise is not None
+        n = row[1].long().expand(x.shape[0])
+        x0, eps = self.schedule.predict(
+            denoise(x, self._loop_time(row[0], x)), x, n, clipped_eps=self.clipped_eps
+        )  # (B, *A) each
+        return row[2] * x0 + row[3] * eps + row[4] * noise  # (B, *A)
 
     def extra_repr(self) -> str:
         return super().extra_repr() + (f", eta={self.eta}" if self.eta else "")
@@ -594,6 +700,23 @@ class DDPMSampler(Sampler):
             if i < last:
                 x = x + std * self._step_noise(step_noise, i, x)  # (B, *A)
         return x
+
+    def loop_table(self) -> Tensor:
+        """Rows ``(t, a, b, c_x0, c_xt, std)`` (the last std is 0)."""
+        rows = [[float(t), a, b, c0, ct, sd] for t, (a, b), c0, ct, sd in self._steps]
+        return torch.tensor(rows, dtype=torch.float64)
+
+    def loop_step(
+        self,
+        x: Tensor,
+        row: Tensor,
+        noise: Tensor | None,
+        denoise: Callable[[Tensor, Tensor], Tensor],
+    ) -> Tensor:
+        assert isinstance(self.schedule, DiscreteSchedule) and noise is not None
+        raw = denoise(x, self._loop_time(row[0], x))  # (B, *A)
+        x0 = self.schedule.clip(row[1] * x + row[2] * raw)  # (B, *A)
+        return row[3] * x0 + row[4] * x + row[5] * noise  # (B, *A)
 
 
 __all__ = [
