@@ -53,6 +53,7 @@ _LAZY = {
     "analyze": "policyprune.bench",
     "prune_and_finetune": "policyprune.prune.finetune",
     "load_diffusion_policy": "policyprune.adapters.dpt.checkpoint",
+    "write_diffusion_policy": "policyprune.adapters.dpt.checkpoint",
     "DistributionMatchingConfig": "policyprune.distill",
     "TrajectoryConfig": "policyprune.distill",
     "TrajectoryDistiller": "policyprune.distill",

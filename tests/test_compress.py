@@ -130,6 +130,19 @@ def test_compress_a_checkpoint_end_to_end(inputs, tmp_path, capsys):
     summary = json.loads((out / "compress.json").read_text())
     assert summary["onnx"] == "student.onnx" and summary["kept"] == result.kept
 
+    # the student written back as a Diffusion Policy checkpoint: its own denoiser, the cut
+    # depth, a DDIM scheduler at the student's positions
+    from policyprune.adapters.dpt.checkpoint import load_checkpoint
+
+    assert "student.ckpt" in printed
+    back = load_checkpoint(out / "student.ckpt")
+    assert back.model_kwargs["n_layer"] == 1 and back.meta.n_action_steps > 0
+    with torch.no_grad():
+        t = torch.tensor([10, 90])
+        x = torch.randn(2, 8, ACTION_DIM, generator=g)
+        c = torch.randn(2, 2, 5, generator=g)
+        assert torch.equal(back.denoiser.eval()(x, t, c), model(x, t, c))
+
     # rerunning the finished folder changes nothing
     before = _student_state(out)
     assert main(["compress", str(ckpt), "--data", str(data), "--out", str(out), *TINY]) == 0

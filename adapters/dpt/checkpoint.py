@@ -28,6 +28,11 @@ from ``cfg.policy.model`` (EMA weights by default), the DDPM schedule from
 transformer policies are supported; image (hybrid) policies are refused with a clear error (their
 observation encoder is not mapped yet), U-Net policies too (depth pruning needs a transformer).
 
+:func:`write_checkpoint` writes a compressed student back in the same layout, for Diffusion
+Policy's own eval scripts: the source's config with the student's depth and a diffusers
+``DDIMScheduler`` that visits the student's positions, the source's policy state with the
+student's ``model.*`` weights; no optimizer state and no pickles.
+
 Example:
     >>> import tempfile, torch
     >>> path = tempfile.mktemp(suffix=".ckpt")
@@ -41,32 +46,40 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import io
 import os
 import pickle
+import re
 import warnings
 import zipfile
 from collections import OrderedDict, defaultdict
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from policyprune.errors import InvalidType, InvalidValue
 from policyprune.sampling.schedules import DiscreteSchedule
 
 from .model import TransformerForDiffusion
 
+if TYPE_CHECKING:
+    from policyprune.prune import PruneResult
+
 __all__ = [
     "CheckpointMeta",
     "DiffusionPolicyCheckpoint",
     "Normalizer",
     "UnsafeCheckpoint",
+    "ddim_steps_offset",
     "load_checkpoint",
     "load_diffusion_policy",
     "read_workspace",
+    "write_checkpoint",
+    "write_diffusion_policy",
 ]
 
 
@@ -680,6 +693,422 @@ def load_checkpoint(path: str | os.PathLike, ema: bool = True) -> DiffusionPolic
 load_diffusion_policy = load_checkpoint
 
 
+# ---- writing a student back -----------------------------------------------------------------------
+_DDIM_TARGET = "diffusers.schedulers.scheduling_ddim.DDIMScheduler"
+_WRITE_FORMAT = "policyprune.dp-writeback/1"
+# The named arguments of upstream's transformer policies: any other key of cfg.policy is passed
+# on to ``noise_scheduler.step(...)`` (both classes keep their ``**kwargs`` for it).
+_POLICY_ARGS = {
+    "DiffusionTransformerLowdimPolicy": {
+        "_target_", "model", "noise_scheduler", "horizon", "obs_dim", "action_dim",
+        "n_action_steps", "n_obs_steps", "num_inference_steps", "obs_as_cond",
+        "pred_action_steps_only",
+    },
+    "DiffusionTransformerHybridImagePolicy": {
+        "_target_", "shape_meta", "noise_scheduler", "horizon", "n_action_steps", "n_obs_steps",
+        "num_inference_steps", "crop_shape", "obs_encoder_group_norm", "eval_fixed_crop",
+        "n_layer", "n_cond_layers", "n_head", "n_emb", "p_drop_emb", "p_drop_attn",
+        "causal_attn", "time_as_cond", "obs_as_cond", "pred_action_steps_only",
+    },
+}  # fmt: skip
+# keyword arguments of DDIMScheduler.step that a config may set (diffusers 0.11 to today)
+_DDIM_STEP_KWARGS = {"eta", "use_clipped_model_output"}
+# Carried over from the source's scheduler when it has them. Fields diffusers 0.11.1 (upstream's
+# pinned version) lacks, such as ``timestep_spacing``, are written only where the source had
+# them: that DDIMScheduler refuses unknown arguments.
+_DDIM_CARRIED = ("trained_betas", "clip_sample_range", "thresholding", "rescale_betas_zero_snr")
+_STACKS = ("decoder.layers.", "encoder.layers.")
+
+
+def ddim_steps_offset(positions: Sequence[int], num_train_timesteps: int) -> int:
+    """The ``steps_offset`` with which diffusers' ``DDIMScheduler`` (default "leading" spacing,
+    ``set_alpha_to_one=True``) visits exactly ``positions`` (position ``n`` = timestep ``n - 1``)
+    and then the clean sample, in ``K = len(positions)`` steps.
+
+    ``set_timesteps(K)`` gives timesteps ``offset + r * (K - 1 - k)`` (``r = T // K``) and each
+    step goes ``r`` timesteps down, the last one below 0 (alpha_bar 1): so the positions must be
+    ``r`` apart with the last in ``[1, r]``. Others raise ``InvalidValue`` naming them.
+
+    >>> ddim_steps_offset([95, 70, 45, 20], 100)
+    19
+    >>> ddim_steps_offset([100, 80, 50, 30], 100)
+    Traceback (most recent call last):
+    ...
+    policyprune.errors.InvalidValue: positions: expected 4 positions 25 apart (num_train_timesteps // 4) with the last in [1, 25], as diffusers' DDIMScheduler steps (e.g. [100, 75, 50, 25]), got [100, 80, 50, 30]
+    """
+    if isinstance(positions, (str, bytes)) or not isinstance(positions, Sequence):
+        raise InvalidType("positions", "a sequence of ints", type(positions).__name__)
+    pos = list(positions)
+    t = num_train_timesteps
+    ints = all(isinstance(n, int) and not isinstance(n, bool) for n in pos)
+    if not pos or not ints or any(not 1 <= n <= t for n in pos):
+        raise InvalidValue(
+            "positions", f"a non-empty list of ints in [1, {t}] (num_train_timesteps)", repr(pos)
+        )
+    k = len(pos)
+    r = t // k
+    if any(a - b != r for a, b in zip(pos, pos[1:])) or not 1 <= pos[-1] <= r:
+        # the trailing grid, and the ones through the student's first / last position
+        starts = (r * k, pos[0], pos[-1] + r * (k - 1))
+        examples = [[s - r * i for i in range(k)] for s in dict.fromkeys(starts)]
+        shown = " or ".join(repr(e) for e in examples if 1 <= e[-1] <= r)
+        raise InvalidValue(
+            "positions",
+            f"{k} positions {r} apart (num_train_timesteps // {k}) with the last in [1, {r}], "
+            f"as diffusers' DDIMScheduler steps (e.g. {shown})",
+            repr(pos),
+        )
+    return pos[-1] - 1
+
+
+def _sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _split_stack(key: str) -> tuple[str, int, str] | None:
+    for stack in _STACKS:
+        if key.startswith(stack):
+            index, _, rest = key[len(stack) :].partition(".")
+            if index.isdigit():
+                return stack, int(index), rest
+    return None
+
+
+def _student_depths(source: Mapping[str, Tensor], student: Mapping[str, Tensor]) -> dict[str, int]:
+    """``{stack: depth}`` of the student, checked against the source's ``model.*`` layout:
+    the same keys and shapes, fewer (or as many) blocks renumbered ``0 .. depth - 1``."""
+    template: dict[str, dict[str, Tensor]] = {}  # stack -> rest -> tensor of the source's block 0
+    plain: dict[str, Tensor] = {}
+    for key, value in source.items():
+        split = _split_stack(key)
+        if split is None:
+            plain[key] = value
+        elif split[1] == 0:
+            template.setdefault(split[0], {})[split[2]] = value
+    seen: dict[str, dict[int, set[str]]] = {s: {} for s in template}
+    problems = []
+    for key, value in student.items():
+        split = _split_stack(key)
+        want = plain.get(key) if split is None else template.get(split[0], {}).get(split[2])
+        if want is None:
+            problems.append(f"unexpected {key}")
+            continue
+        if tuple(value.shape) != tuple(want.shape):
+            problems.append(f"{key} of shape {tuple(value.shape)}, not {tuple(want.shape)}")
+        if split is not None:
+            seen[split[0]].setdefault(split[1], set()).add(split[2])
+    problems += [f"missing {k}" for k in plain if k not in student]
+    depths = {}
+    for stack, blocks in seen.items():
+        depth = len(blocks)
+        if sorted(blocks) != list(range(depth)) or depth == 0:
+            problems.append(f"{stack}* blocks numbered {sorted(blocks)}, not 0 .. n-1 (n >= 1)")
+        for index, rests in sorted(blocks.items()):
+            problems += [
+                f"missing {stack}{index}.{r}" for r in sorted(set(template[stack]) - rests)
+            ]
+        depths[stack] = depth
+    if problems:
+        raise InvalidValue(
+            "student",
+            "the source's TransformerForDiffusion with fewer blocks (same keys and shapes, blocks "
+            "renumbered 0 .. n-1)",
+            "; ".join(problems[:6])
+            + (f" (+{len(problems) - 6} more)" if len(problems) > 6 else ""),
+        )
+    return depths
+
+
+def _literal(value: Any) -> Any:
+    """A value for the config's record: plain types, ``${`` escaped (no interpolation)."""
+    if isinstance(value, Mapping):
+        return {str(k): _literal(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_literal(v) for v in value]
+    if value is None or isinstance(value, (bool, int, float)):
+        return value
+    return re.sub(r"(?<!\\)\$\{", r"\\${", str(value))
+
+
+def _resolve_student(
+    student: Any,
+    positions: Sequence[int] | None,
+    clipped_eps: bool | None,
+    result: Any,
+    schedule: DiscreteSchedule | None,
+) -> tuple[nn.Module, list[int], bool, Any, DiscreteSchedule | None]:
+    from policyprune.prune import PruneResult, load_pruned, read_prune_meta
+
+    if isinstance(student, (str, os.PathLike)):
+        directory = Path(student)
+        meta = read_prune_meta(directory)
+        model, saved = load_pruned(directory)
+        result = saved if result is None else result
+        schedule = meta.schedule if schedule is None else schedule
+        sampler = meta.sampler or {}
+        if positions is None:
+            if sampler.get("kind") != "ddim" or not sampler.get("positions"):
+                raise InvalidValue(
+                    "positions",
+                    "the student's DDIM positions (pass positions=, or a directory whose "
+                    "prune.json has a 'ddim' sampler with positions)",
+                    f"{directory}: sampler {sampler or None}",
+                )
+            positions = list(sampler["positions"])
+        if clipped_eps is None:
+            clipped_eps = bool(sampler.get("clipped_eps", True))
+        student = model
+    if not isinstance(student, nn.Module):
+        raise InvalidType(
+            "student", "an nn.Module or a save_pruned directory", type(student).__name__
+        )
+    if positions is None:
+        raise InvalidValue("positions", "the student's DDIM positions, largest first", None)
+    clipped_eps = True if clipped_eps is None else clipped_eps
+    if not isinstance(clipped_eps, bool):
+        raise InvalidType("clipped_eps", "a bool", type(clipped_eps).__name__)
+    if result is not None and not isinstance(result, PruneResult):
+        raise InvalidType("result", "the student's PruneResult", type(result).__name__)
+    if schedule is not None and not isinstance(schedule, DiscreteSchedule):
+        raise InvalidType("schedule", "a DiscreteSchedule", type(schedule).__name__)
+    return student, list(positions), clipped_eps, result, schedule
+
+
+def _same_schedule(mine: DiscreteSchedule, source: DiscreteSchedule) -> bool:
+    return (
+        mine.num_steps == source.num_steps
+        and mine.prediction_type == source.prediction_type
+        and mine.clip_sample == source.clip_sample
+        and torch.allclose(mine.alphas_cumprod, source.alphas_cumprod, rtol=0, atol=1e-6)
+    )
+
+
+def write_checkpoint(
+    source: str | os.PathLike,
+    student: nn.Module | str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    positions: Sequence[int] | None = None,
+    clipped_eps: bool | None = None,
+    result: PruneResult | None = None,
+    schedule: DiscreteSchedule | None = None,
+    ema: bool = True,
+) -> Path:
+    """Write ``student`` as a Diffusion Policy workspace ``.ckpt`` that upstream's eval scripts
+    load unchanged (``torch.load(f, pickle_module=dill)``, ``hydra.utils.instantiate``).
+
+    Args:
+        source: the teacher's workspace ``.ckpt`` (read with the restricted unpickler; its
+            pickled objects are never run nor carried over).
+        student: the depth-pruned, step-distilled ``TransformerForDiffusion`` (its blocks
+            renumbered ``0 .. n-1``), or a :func:`policyprune.save_pruned` directory (then
+            ``positions`` / ``clipped_eps`` / ``result`` / ``schedule`` default to its own).
+        out: the new ``.ckpt``, written atomically; not ``source``.
+        positions: the student's DDIM positions, largest first (e.g. ``[95, 70, 45, 20]``);
+            they must be what diffusers' ``DDIMScheduler`` steps through
+            (:func:`ddim_steps_offset`), else ``InvalidValue`` naming them.
+        clipped_eps: the student's ``DDIMSampler(clipped_eps=...)`` (default True): written as
+            the step kwarg ``use_clipped_model_output``.
+        result: the student's :class:`~policyprune.PruneResult`, recorded in the config.
+        schedule: the student's schedule, checked equal to the source's.
+        ema: the non-model entries (normaliser, observation encoder) come from the source's
+            ``ema_model`` state (``False``: ``model``).
+
+    The config is the source's with ``n_layer`` (``n_cond_layers`` for a pruned condition
+    encoder) set to the student's depth in ``policy.model`` (low-dim) or ``policy`` (hybrid
+    image), ``policy.noise_scheduler`` a ``DDIMScheduler`` of the same betas, clipping and
+    prediction type (``set_alpha_to_one``, ``steps_offset``), ``policy.num_inference_steps =
+    len(positions)``, and a top-level ``policyprune`` block recording what was done (scheme,
+    kept blocks, positions, the source's sha256). ``state_dicts``: ``model`` and (unless the
+    workspace trains without EMA) ``ema_model``, both the source's policy state with the
+    student's ``model.*``; no optimizer, no pickles. Needs omegaconf (``pip install 'policyprune[test]'``). Returns ``out``.
+    """
+    try:
+        from omegaconf import OmegaConf
+    except ImportError as err:
+        raise ModuleNotFoundError(
+            "write_checkpoint needs omegaconf to write the OmegaConf config Diffusion Policy "
+            "reads: pip install 'policyprune[test]' (or pip install 'omegaconf>=2.3')",
+            name="omegaconf",
+        ) from err
+    from policyprune.atomic import atomic_path, check_output_path
+
+    if not isinstance(ema, bool):
+        raise InvalidType("ema", "a bool", type(ema).__name__)
+    source = Path(source)
+    out_path = check_output_path(out, "out")
+    if source.exists() and out_path.resolve() == source.resolve():
+        raise InvalidValue("out", "a new file (not the source checkpoint)", str(out_path))
+    student, positions, clipped_eps, result, schedule = _resolve_student(
+        student, positions, clipped_eps, result, schedule
+    )
+
+    payload = read_workspace(source)
+    cfg = payload["cfg"]
+    if not isinstance(cfg, Mapping):
+        raise InvalidValue("cfg", "an OmegaConf mapping", type(cfg).__name__)
+    cfg = _plain(cfg)  # a fresh copy to edit
+    policy = cfg.get("policy")
+    if not isinstance(policy, dict):
+        raise InvalidValue("cfg.policy", "a section of the workspace config", "missing")
+    policy_cls = _short(policy.get("_target_"))
+    model_cfg = policy.get("model")
+    if isinstance(model_cfg, dict):  # low-dim: policy.model is the denoiser's own section
+        where = "policy.model"
+        if _short(model_cfg.get("_target_")) != "TransformerForDiffusion":
+            found = _short(model_cfg.get("_target_"))
+            raise InvalidValue(f"cfg.{where}._target_", "TransformerForDiffusion", found)
+    elif "Transformer" in policy_cls and "n_layer" in policy:  # hybrid: arch args on the policy
+        where, model_cfg = "policy", policy
+    else:
+        raise InvalidValue(
+            "cfg.policy", "a transformer policy (policy.model or policy.n_layer)", policy_cls
+        )
+    source_schedule, _ = _schedule(cfg)
+    if schedule is not None and not _same_schedule(schedule, source_schedule):
+        raise InvalidValue(
+            "schedule",
+            f"the source checkpoint's ({source_schedule!r}): a DDIMScheduler of its config "
+            "would not sample as the student does",
+            repr(schedule),
+        )
+    steps_offset = ddim_steps_offset(positions, source_schedule.num_steps)
+    nfe = len(positions)
+
+    # ---- state dicts
+    state_dicts = payload["state_dicts"]
+    if not isinstance(state_dicts, Mapping):
+        raise InvalidValue("state_dicts", "a mapping", type(state_dicts).__name__)
+    which = "ema_model" if ema and "ema_model" in state_dicts else "model"
+    if ema and which == "model":
+        warnings.warn("source has no 'ema_model' weights; using 'model'", stacklevel=2)
+    base = state_dicts.get(which)
+    if not isinstance(base, Mapping):
+        raise InvalidValue(
+            "state_dicts", f"a '{which}' state_dict", f"keys {sorted(map(str, state_dicts))}"
+        )
+    source_model = {k[len("model.") :]: v for k, v in base.items() if k.startswith("model.")}
+    mine = {k: v.detach() for k, v in student.state_dict().items()}
+    depths = _student_depths(source_model, mine)
+
+    def policy_state() -> OrderedDict:
+        # the source's order, the student's model.* where the source's were (in its dtype)
+        new: OrderedDict = OrderedDict()
+        placed = False
+        for key, value in base.items():
+            if not key.startswith("model."):
+                new[key] = value.clone()
+            elif not placed:
+                placed = True
+                for k, v in mine.items():
+                    new["model." + k] = v.to("cpu", source_model[_template_key(k)].dtype).clone()
+        return new
+
+    training = cfg.get("training")
+    use_ema = training.get("use_ema") if isinstance(training, dict) else None
+    written = {"model": policy_state()}
+    # upstream's workspace loads every entry into its attribute of that name: ema_model is None
+    # when training.use_ema is off, so it is written only where the source has the slot.
+    if ("ema_model" in state_dicts) if use_ema is None else bool(use_ema):
+        written["ema_model"] = policy_state()
+    # Not written: the optimizer (workspace.load_payload calls optimizer.load_state_dict on it:
+    # the source's moments are for the teacher's parameters, a size mismatch, and an empty dict
+    # has no param_groups; without it the workspace keeps its fresh optimizer), other training
+    # state, and every pickle (never unpickled here, so never carried).
+    dropped = sorted(k for k in map(str, state_dicts) if k not in written)
+
+    # ---- config
+    source_depth = dict.fromkeys(depths, 0)
+    for key in source_model:
+        split = _split_stack(key)
+        if split is not None:
+            source_depth[split[0]] = max(source_depth[split[0]], split[1] + 1)
+    fields = {}
+    for stack, depth in depths.items():
+        if stack == "decoder.layers." or "decoder.layers." not in depths:
+            fields["n_layer"] = depth
+        else:
+            fields["n_cond_layers"] = depth  # the observation encoder's transformer
+    model_cfg.update(fields)
+    noise = dict(policy["noise_scheduler"])
+    scheduler = {
+        "_target_": _DDIM_TARGET,
+        "num_train_timesteps": source_schedule.num_steps,
+        "beta_start": noise.get("beta_start", 1e-4),
+        "beta_end": noise.get("beta_end", 0.02),
+        "beta_schedule": noise.get("beta_schedule", "linear"),
+        "clip_sample": bool(noise.get("clip_sample", True)),
+        "set_alpha_to_one": True,
+        "steps_offset": steps_offset,
+        "prediction_type": source_schedule.prediction_type,
+    }
+    scheduler.update((k, noise[k]) for k in _DDIM_CARRIED if k in noise)
+    if "timestep_spacing" in noise:
+        scheduler["timestep_spacing"] = "leading"
+    policy["noise_scheduler"] = scheduler
+    policy["num_inference_steps"] = nfe
+    named = _POLICY_ARGS.get(policy_cls)
+    if named is not None:
+        other = sorted(k for k in policy if k not in named and k not in _DDIM_STEP_KWARGS)
+        if other:
+            raise InvalidValue(
+                "cfg.policy",
+                f"no scheduler.step keyword arguments but {sorted(_DDIM_STEP_KWARGS)} "
+                "(DDIMScheduler.step takes no others)",
+                f"also {other}",
+            )
+    if "eta" in policy:
+        policy["eta"] = 0.0  # the student's DDIM is deterministic
+    policy["use_clipped_model_output"] = clipped_eps
+    timesteps = [n - 1 for n in positions]
+    record: dict[str, Any] = {
+        "format": _WRITE_FORMAT,
+        "source": {"file": source.name, "sha256": _sha256_file(source), "weights": which},
+        "depth": {
+            s.split(".")[0]: {"source": source_depth[s], "student": d} for s, d in depths.items()
+        },
+        "prune": None
+        if result is None
+        else {
+            "adapter": result.adapter,
+            "scheme": result.scheme,
+            "kept": result.kept,
+            "original_depth": result.original_depth,
+            "selection": result.selection,
+        },
+        "sampler": {
+            "kind": "ddim",
+            "nfe": nfe,
+            "positions": positions,
+            "timesteps": timesteps,
+            "clipped_eps": clipped_eps,
+        },
+        "dropped": {"state_dicts": dropped, "pickles": list(payload["skipped_pickles"])},
+    }
+    if isinstance(cfg.get("policyprune"), dict):
+        record["previous"] = cfg["policyprune"]  # the source was itself written back
+    cfg["policyprune"] = _literal(record)
+    config = OmegaConf.create(cfg)
+
+    out_payload = {"cfg": config, "state_dicts": written, "pickles": {}}
+    with atomic_path(out_path, "out") as tmp, tmp.open("wb") as f:
+        torch.save(out_payload, f)  # the standard pickle module (dill reads it)
+    return out_path
+
+
+def _template_key(key: str) -> str:
+    split = _split_stack(key)
+    return key if split is None else f"{split[0]}0.{split[2]}"
+
+
+#: ``write_checkpoint`` under the name of ``load_diffusion_policy``'s counterpart.
+write_diffusion_policy = write_checkpoint
+
+
 # ---- policyprune compress ------------------------------------------------------------------------
 def compress_source(path: Path, data: Path, obs_keys: str | None = None) -> Any:
     """A workspace checkpoint + its zarr replay buffer as a :class:`policyprune.compress.sources.
@@ -733,6 +1162,8 @@ def compress_source(path: Path, data: Path, obs_keys: str | None = None) -> Any:
             f"{ckpt.schedule!r}; {len(windows)} training / {len(val)} held-out windows "
             f"({len(train_eps)} / {len(val_eps)} episodes), obs = {obs_text}"
         ),
+        # `policyprune compress` writes the student back in this checkpoint's own layout
+        extra={"write_back": lambda student_dir, out: write_checkpoint(path, student_dir, out)},
     )
 
 

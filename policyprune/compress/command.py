@@ -120,6 +120,16 @@ def run_compress(args: argparse.Namespace) -> int:
     print(f"student: {result.student_dir} (kept {result.kept}, sampler {result.sampler})")
     if result.onnx is not None:
         print(f"onnx: {result.onnx}")
+    write_back = source.extra.get("write_back")
+    if write_back is not None:  # the reader can save the student in the checkpoint's own layout
+        from ..errors import InvalidValue
+
+        try:
+            print(
+                f"checkpoint (the source's own format): {write_back(result.student_dir, Path(args.out) / 'student.ckpt')}"
+            )
+        except (InvalidValue, ModuleNotFoundError) as err:
+            print(f"checkpoint: not written back ({err})")
     print(
         f"fidelity ({f['windows']} held-out windows, same noise): MSE student vs teacher "
         f"{f['mse_student_vs_teacher']:.5f}, teacher vs demo {f['mse_teacher_vs_demo']:.5f}; "
