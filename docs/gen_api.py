@@ -76,6 +76,7 @@ SECTIONS: dict[str, list[str]] = {
     ],
     "policyprune.atomic": ["atomic_path", "atomic_dir", "recover", "verify_manifest"],
     "policyprune.bench": ["PolicySpec", "compare"],
+    "policyprune.bench.plan": ["measure", "choose", "pareto_front", "LatencyTable", "PlanRow"],
 }
 
 

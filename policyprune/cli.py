@@ -711,6 +711,265 @@ def baked_schedule_line(schedule: Any, meta: Any) -> str:
     return f"default {what} schedule (not saved with the model)"
 
 
+# ---- plan -----------------------------------------------------------------------------------
+PLAN_SCHEMES = ("8:8", "6:8", "4:8", "2:8")
+PLAN_NFES = (1, 2, 4, 10, 100)
+
+
+def add_plan(sub: Any) -> None:
+    """Register ``policyprune plan``.
+
+    >>> build_parser().parse_args(["plan", "--budget-ms", "2", "--nfes", "1", "4"]).nfes
+    [1, 4]
+    """
+    p = sub.add_parser(
+        "plan",
+        help="the N:M scheme x NFE that fits a latency budget (Pareto front, choice)",
+        description="Measure (or read) latency per N:M scheme x NFE (x precision) on one "
+        "backend; print the Pareto front and the configuration to deploy within --budget-ms.",
+    )
+    p.add_argument(
+        "model",
+        nargs="?",
+        metavar="MODEL",
+        help=f"a preset name (default {DEFAULT_MODEL}), a directory written by save_pruned, or "
+        "a trained policy's checkpoint file; not with --measurement",
+    )
+    p.add_argument(
+        "--model",
+        dest="factory",
+        metavar="PKG.MODULE:FACTORY",
+        help=f"a factory returning {FACTORY_RETURNS}; the current directory is importable",
+    )
+    p.add_argument(
+        "--budget-ms",
+        type=_positive_float,
+        metavar="MS",
+        help="latency budget per action chunk (median ms); without it: table and front only",
+    )
+    p.add_argument(
+        "--backend", help="one of torch, onnxruntime, coreml (default onnxruntime when measuring)"
+    )
+    p.add_argument(
+        "--schemes",
+        nargs="+",
+        metavar="N:M",
+        help=f"depth schemes (default when measuring: {' '.join(PLAN_SCHEMES)}); N == M is the "
+        "unpruned model",
+    )
+    p.add_argument(
+        "--nfes",
+        nargs="+",
+        type=_positive_int,
+        metavar="K",
+        help=f"network evaluations per chunk (default when measuring: "
+        f"{' '.join(map(str, PLAN_NFES))})",
+    )
+    p.add_argument(
+        "--precisions",
+        nargs="+",
+        metavar="P",
+        help="precisions (default: the backend's, fp32 for torch / onnxruntime)",
+    )
+    p.add_argument(
+        "--sampler",
+        choices=SAMPLER_KINDS,
+        default="consistency",
+        help="the sampler run at each NFE (default consistency)",
+    )
+    p.add_argument(
+        "--score", default="svd", help="block selection: svd (default), magnitude, random, first"
+    )
+    p.add_argument("--batch", type=_positive_int, default=1, help="batch size (default 1)")
+    p.add_argument(
+        "--threads",
+        type=_positive_int,
+        default=1,
+        help="intra-op threads for torch and onnxruntime (default 1)",
+    )
+    p.add_argument("--warmup", type=_nonneg_int, default=1, help="untimed calls (default 1)")
+    p.add_argument(
+        "--repeats", type=_positive_int, default=5, help="max timed calls per graph (default 5)"
+    )
+    p.add_argument(
+        "--time-per-graph",
+        type=_positive_float,
+        default=1.0,
+        metavar="SECONDS",
+        help="seconds after which a graph's timing stops early (min 3 calls; default 1)",
+    )
+    p.add_argument(
+        "--max-graph-nfe",
+        type=_nonneg_int,
+        default=0,
+        help="largest NFE whose whole sampler is exported and timed as one graph "
+        "(default 0: denoiser per call x NFE, one export per scheme)",
+    )
+    p.add_argument(
+        "--measurement", metavar="FILE", help="read a saved latency table instead of measuring"
+    )
+    p.add_argument(
+        "--quality",
+        metavar="FILE",
+        help="JSON of retention by cell (rows with scheme, nfe, retention), e.g. "
+        "benchmarks/pusht/results/pusht_table2.json",
+    )
+    p.add_argument("--json", metavar="OUT", help="write the table and the plan (re-readable)")
+    p.add_argument("--plot", metavar="OUT.png", help="latency vs quality / GFLOPs, front, budget")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.set_defaults(func=run_plan)
+
+
+def _plan_schemes(schemes: Sequence[str] | None) -> list[str] | None:
+    from .bench.plan import normalize_scheme
+
+    if schemes is None:
+        return None
+    try:
+        return list(dict.fromkeys(normalize_scheme(s) for s in schemes))
+    except ValidationError as err:
+        raise CLIError(f"--schemes: {_one_line(err)}") from None
+
+
+def _select(table: Any, args: argparse.Namespace, schemes: list[str] | None) -> list[Any]:
+    """The rows of a read table for --backend / --schemes / --nfes / --precisions; whatever is
+    asked for must be in the file."""
+    where = f"--measurement {args.measurement}"
+    backends = table.backends()
+    if args.backend is None and len(backends) > 1:
+        raise CLIError(f"{where} has rows for {', '.join(backends)}: pass --backend")
+    backend = args.backend or backends[0]
+    rows = [r for r in table.rows if r.backend == backend]
+    if not rows:
+        raise CLIError(f"{where}: no rows for backend {backend} (it has {', '.join(backends)})")
+    for flag, wanted, attr in (
+        ("--schemes", schemes, "scheme"),
+        ("--nfes", args.nfes, "nfe"),
+        ("--precisions", args.precisions, "precision"),
+    ):
+        if wanted is None:
+            continue
+        have = list(dict.fromkeys(getattr(r, attr) for r in rows))
+        missing = [w for w in wanted if w not in have]
+        if missing:
+            raise CLIError(
+                f"{flag} {' '.join(map(str, missing))}: not in {args.measurement} "
+                f"(it has {' '.join(map(str, have))})"
+            )
+        rows = [r for r in rows if getattr(r, attr) in wanted]
+    return rows
+
+
+def run_plan(args: argparse.Namespace) -> int:
+    """``policyprune plan``: measure or read the latency table, print it with the Pareto front
+    and the choice for ``--budget-ms``; exit code 1 when no configuration meets the budget.
+    Flags are checked before any model is built:
+
+    >>> run_plan(build_parser().parse_args(["plan", "--schemes", "9:8"]))
+    Traceback (most recent call last):
+    ...
+    policyprune.cli.CLIError: --schemes: scheme: expected an 'N:M' scheme, e.g. '4:8', got '9:8' (scheme '9:8': N must be <= M, got N=9, M=8)
+    """
+    from rich.console import Console
+
+    from .bench.latency import BACKENDS, parse_backends
+    from .bench.plan import (
+        MEASURED_PRECISION,
+        LatencyTable,
+        MeasurementFailed,
+        choose,
+        default_keys,
+        measure,
+        pareto_front,
+        plan_document,
+        plan_tables,
+        read_quality,
+        with_quality,
+        write_plot,
+    )
+    from .prune.scoring import METHODS
+
+    if args.backend is not None:
+        try:
+            names = parse_backends(args.backend)
+        except ValueError as err:
+            raise CLIError(str(err)) from None
+        if len(names) != 1:
+            raise CLIError(f"--backend: expected one backend, got {args.backend!r}")
+        args.backend = names[0]
+    schemes = _plan_schemes(args.schemes)
+    if args.score not in METHODS:
+        raise CLIError(f"--score: expected one of {list(METHODS)}, got {args.score!r}")
+    _check_out(args.json, "--json path")
+    _check_out(args.plot, "--plot path", ".png")
+    if args.plot:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            raise CLIError("--plot needs matplotlib: pip install 'policyprune[plot]'") from None
+    if args.measurement and (args.model or args.factory):
+        raise CLIError(
+            "--measurement reads a saved table: give no MODEL / --model (the table names its model)"
+        )
+    quality = read_quality(args.quality) if args.quality else None  # before any timing
+    if args.measurement:
+        table = LatencyTable.load(args.measurement)
+        rows = _select(table, args, schemes)
+    else:
+        backend = args.backend or "onnxruntime"
+        reason = BACKENDS[backend](threads=args.threads).unavailable_reason()
+        if reason:
+            raise CLIError(f"--backend {backend}: {reason}")
+        native = MEASURED_PRECISION[backend]
+        if args.precisions is not None and args.precisions != [native]:
+            raise CLIError(
+                f"--precisions {' '.join(args.precisions)}: {backend} is measured in {native} "
+                "only (the precision analyze runs it in)"
+            )
+        err = Console(stderr=True)
+        progress = (
+            (lambda msg: None) if args.quiet else (lambda msg: err.print(f"[dim]{msg}[/dim]"))
+        )
+        spec = resolve_spec(args.model, args.factory, args.batch)
+        try:
+            table = measure(
+                spec,
+                schemes or list(PLAN_SCHEMES),
+                args.nfes or list(PLAN_NFES),
+                backend,
+                threads=args.threads,
+                precisions=args.precisions,
+                sampler=args.sampler,
+                score=args.score,
+                warmup=args.warmup,
+                repeats=args.repeats,
+                budget_s=args.time_per_graph,
+                max_graph_nfe=args.max_graph_nfe,
+                progress=progress,
+            )
+        except MeasurementFailed as failed:
+            print(f"policyprune: error: {_one_line(failed)}", file=sys.stderr)
+            return EXIT_FAILURE
+        rows = table.rows
+    if quality is not None:
+        rows = with_quality(rows, quality)
+    keys = default_keys(rows)
+    front = pareto_front(rows, keys)
+    choice = choose(rows, args.budget_ms) if args.budget_ms is not None else None
+    out = Console()
+    if not out.is_terminal:  # piped / captured: room for every column instead of 80
+        out = Console(width=150)
+    out.print(*plan_tables(rows, table, front, choice))
+    if choice is not None:
+        print(choice.message())
+    if args.json:
+        doc = plan_document(table, rows, front, keys, choice, args.quality)
+        print(f"wrote {table.save(args.json, doc)}")
+    if args.plot:
+        print(f"wrote {write_plot(rows, args.plot, front, choice)}")
+    return EXIT_FAILURE if choice is not None and not choice.fits else 0
+
+
 # ---- entry point ----------------------------------------------------------------------------
 def add_compress(sub: Any) -> None:
     """Register ``policyprune compress`` (:mod:`policyprune.compress.command`)."""
@@ -719,7 +978,12 @@ def add_compress(sub: Any) -> None:
     add(sub)
 
 
-SUBCOMMANDS: tuple[Callable[[Any], None], ...] = (add_analyze, add_export, add_compress)
+SUBCOMMANDS: tuple[Callable[[Any], None], ...] = (
+    add_analyze,
+    add_export,
+    add_compress,
+    add_plan,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

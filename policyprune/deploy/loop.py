@@ -64,7 +64,14 @@ def run_loop(
     sampler: nn.Module, noise: Tensor, cond: Conditioning, step_noise: Tensor | None = None
 ) -> Tensor:
     """The loop form in torch (what the exported graph computes): ``nfe`` applications of
-    ``sampler.loop_step`` from ``noise * loop_init_scale``."""
+    ``sampler.loop_step`` from ``noise * loop_init_scale`` (the module example compares it with
+    the sampler itself).
+
+    >>> run_loop(None, torch.zeros(1), {})
+    Traceback (most recent call last):
+    ...
+    AttributeError: 'NoneType' object has no attribute 'loop_table'
+    """
     table = sampler.loop_table().to(noise.dtype)
     prepared = sampler.adapter.prepare_condition(sampler.policy, cond)
     steps = loop_noise(sampler, step_noise, noise)
@@ -255,7 +262,18 @@ def export_loop_onnx(
     opset: int | None = None,
 ) -> SamplerGraph:
     """Export ``sampler`` in loop form to ``path`` (atomically); returns the unrolled
-    :class:`SamplerGraph` with the same inputs (the torch reference for parity)."""
+    :class:`SamplerGraph` with the same inputs (the torch reference for parity). Parity is
+    :func:`policyprune.export`'s job (``loop=True``), which calls this.
+
+    Sketch, not run as a doctest (it traces a step graph, seconds)::
+
+        export_loop_onnx(DDPMSampler(policy, adapter, schedule, 100), "teacher.onnx")
+
+    >>> export_loop_onnx(torch.nn.Linear(2, 2), "x.onnx")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    TypeError: sampler: expected an nn.Module with the policyprune sampler interface ...
+    """
     import tempfile
     from pathlib import Path
 

@@ -567,6 +567,13 @@ def quantize_onnx(
     Sketch, not run as a doctest (the module example runs a small one)::
 
         r = quantize_onnx("dp.onnx", "dp.int8.onnx", "int8-dynamic"); r.rel_err, r.size_bytes
+
+    The precision is checked before any file is read:
+
+    >>> quantize_onnx("dp.onnx", "dp.int4.onnx", "int4")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    policyprune.errors.InvalidValue: precision: expected one of [...], got 'int4'
     """
     check_choice("precision", precision, PRECISIONS)
     check_int("draws", draws, low=1)
