@@ -590,6 +590,12 @@ def add_export(sub: Any) -> None:
         help="Core ML precision (default fp16); ONNX is fp32",
     )
     p.add_argument("--draws", type=_positive_int, default=4, help="parity draws (default 4)")
+    p.add_argument(
+        "--loop",
+        action="store_true",
+        help="ONNX: the steps as an ONNX Loop over one step graph (export time and size do not "
+        "grow with the NFE; a 100-step teacher exports in seconds) instead of unrolled",
+    )
     p.set_defaults(func=run_export)
 
 
@@ -623,6 +629,7 @@ def run_export(args: argparse.Namespace) -> int:
         precision=args.precision,
         batch=args.batch,
         parity_draws=args.draws,
+        loop=args.loop,
     )
     info = result.spec.to_json()
     ops = ", ".join(f"{k} {v}" for k, v in list(info["ops"].items())[:8])

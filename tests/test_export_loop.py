@@ -125,3 +125,18 @@ def test_mdtv_encoder_runs_once_before_the_loop(tmp_path):
     assert outer_mm > 0 and all(
         n.name.startswith("step/") or n.op_type in ("Gather", "Identity") for n in body
     )
+
+
+@pytest.mark.slow
+def test_cli_exports_the_100_step_teacher_as_a_loop(tmp_path, capsys):
+    from policyprune.cli import main
+
+    out = tmp_path / "teacher.onnx"
+    args = ["export", "dp-t-lowdim", "--sampler", "ddpm", "--nfe", "100", "--loop"]
+    assert main([*args, "--out", str(out), "--draws", "1"]) == 0
+    printed = capsys.readouterr().out
+    assert "NFE 100" in printed and "Loop 1" in printed and "parity" in printed
+    model = onnx.load(str(out))
+    (loop,) = [n for n in model.graph.node if n.op_type == "Loop"]
+    trips = next(i for i in model.graph.initializer if i.name == loop.input[0])
+    assert onnx.numpy_helper.to_array(trips) == 100
