@@ -284,7 +284,10 @@ def plan_cells(student_dirs: Sequence[Path]) -> list[Cell]:
                     "duplicates",
                 )
             seen[name] = d
-            cells.append(Cell(name, int(k), info["kind"], d, info, primary=seed == 0))
+            # a further-trained variant (e.g. DAgger rounds) is reported beside its base
+            # student, not picked for the targets after the fact
+            primary = seed == 0 and not info.get("variant")
+            cells.append(Cell(name, int(k), info["kind"], d, info, primary=primary))
     return cells
 
 
@@ -1080,7 +1083,15 @@ def rescore(
         _check_teacher(cell, teacher)
         model, _ = load_student_model(d, teacher.cfg)
         for k in nfes:
-            name = cell_name(info["selection"], info["scheme"], info["kind"], k)
+            seed = int(info["training_seed"])
+            name = cell_name(
+                info["selection"],
+                info["scheme"],
+                info["kind"],
+                k,
+                None if seed == 0 else seed,
+                info.get("variant"),
+            )
             plan.append((name, student_sampler(model, teacher.cfg, info, k), teacher))
     elif (d / "config.json").is_file() and (d / "model.safetensors").is_file():
         teacher = Teacher.load(d)
