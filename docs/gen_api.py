@@ -61,6 +61,7 @@ SECTIONS: dict[str, list[str]] = {
     "policyprune.distill": ["distill"],
     "policyprune.distill.bank": ["build_bank", "BankBatches", "ConditionWindows", "concat_banks"],
     "policyprune.deploy.loop": ["export_loop_onnx", "run_loop"],
+    "policyprune.deploy.policy_graph": ["export_policy", "PolicyGraph", "executed_steps"],
     "policyprune.deploy.quantize": ["quantize_onnx", "calibration_feeds", "QuantizeResult"],
     "policyprune.compress": ["compress", "CompressConfig", "Windows", "parse_obs_keys"],
     "policyprune.train": ["fit", "BatchStream", "NonFiniteError"],

@@ -4,7 +4,8 @@
 tensor-only inputs (conditioning tensors, initial noise, step noise when the sampler re-noises),
 writes it atomically and checks it against torch; ``loop=True`` (ONNX) traces one step and
 runs it in an ONNX ``Loop`` (:mod:`.loop`); :func:`quantize_onnx` makes fp16 / int8 copies of
-an exported graph with their error reported (:mod:`.quantize`). onnx / onnxruntime / coremltools are imported
+an exported graph with their error reported (:mod:`.quantize`); :func:`export_policy` writes the
+whole policy, observation in and action chunk out (:mod:`.policy_graph`). onnx / onnxruntime / coremltools are imported
 only by the functions that use them.
 
 Example:
@@ -20,15 +21,17 @@ Example:
 from __future__ import annotations
 
 from .api import FORMATS, ExportResult, export
-from .loop import LoopStepGraph, export_loop_onnx, run_loop
 from .coreml import CoreMLSpec, coreml_spec, coreml_unavailable_reason, export_coreml
+from .loop import LoopStepGraph, export_loop_onnx, run_loop
 from .onnx import ExportError, OnnxSpec, TensorInfo, export_onnx, onnx_spec, ort_session
 from .parity import Parity, ParityError, check_parity
+from .policy_graph import AffineNormalizer, PolicyGraph, executed_steps, export_policy
 from .quantize import QuantizeResult, calibration_feeds, quantize_onnx
 from .wrap import DenoiserGraph, PrepareGraph, SamplerGraph, TensorCall
 
 __all__ = [
     "FORMATS",
+    "AffineNormalizer",
     "CoreMLSpec",
     "DenoiserGraph",
     "ExportError",
@@ -37,6 +40,7 @@ __all__ = [
     "OnnxSpec",
     "Parity",
     "ParityError",
+    "PolicyGraph",
     "PrepareGraph",
     "QuantizeResult",
     "SamplerGraph",
@@ -49,6 +53,8 @@ __all__ = [
     "export",
     "export_coreml",
     "export_loop_onnx",
+    "export_policy",
+    "executed_steps",
     "export_onnx",
     "onnx_spec",
     "ort_session",
