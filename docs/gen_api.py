@@ -62,6 +62,11 @@ SECTIONS: dict[str, list[str]] = {
     "policyprune.distill.bank": ["build_bank", "BankBatches", "ConditionWindows", "concat_banks"],
     "policyprune.deploy.loop": ["export_loop_onnx", "run_loop"],
     "policyprune.deploy.policy_graph": ["export_policy", "PolicyGraph", "executed_steps"],
+    "policyprune.deploy.executorch": [
+        "export_executorch",
+        "load_executorch",
+        "executorch_unavailable_reason",
+    ],
     "policyprune.deploy.quantize": ["quantize_onnx", "calibration_feeds", "QuantizeResult"],
     "policyprune.compress": ["compress", "CompressConfig", "Windows", "parse_obs_keys"],
     "policyprune.train": ["fit", "BatchStream", "NonFiniteError"],

@@ -470,7 +470,8 @@ def add_analyze(sub: Any) -> None:
     p.add_argument(
         "--backend",
         default="torch,onnxruntime,coreml",
-        help="comma-separated: torch, onnxruntime, coreml (default: all three)",
+        help="comma-separated: torch, onnxruntime, coreml, executorch (default: the first "
+        "three; executorch needs the extra: pip install 'policyprune[executorch]')",
     )
     p.add_argument(
         "--compare",
@@ -755,7 +756,8 @@ def add_plan(sub: Any) -> None:
         help="latency budget per action chunk (median ms); without it: table and front only",
     )
     p.add_argument(
-        "--backend", help="one of torch, onnxruntime, coreml (default onnxruntime when measuring)"
+        "--backend",
+        help="one of torch, onnxruntime, coreml, executorch (default onnxruntime when measuring)",
     )
     p.add_argument(
         "--schemes",

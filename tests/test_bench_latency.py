@@ -64,7 +64,7 @@ def test_budget_stops_early_but_keeps_a_minimum():
 
 
 def test_parse_backends():
-    assert parse_backends("torch,onnxruntime,coreml") == list(BACKENDS)
+    assert parse_backends("torch,onnxruntime,coreml,executorch") == list(BACKENDS)
     assert parse_backends(["ORT", "torch", "ort"]) == ["onnxruntime", "torch"]
     with pytest.raises(ValueError, match=r"unknown: tflite"):
         parse_backends("torch,tflite")

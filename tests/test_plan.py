@@ -251,7 +251,7 @@ def _doc(**row_fields):
         (_doc(params=-3), "rows[0].params", "an integer >= 0, got -3"),
         (_doc(scheme="5:4"), "rows[0].scheme", "N must be <= M"),
         (_doc(precision="fp8"), "rows[0].precision", "expected one of ['fp32', 'fp16'"),
-        (_doc(backend="tpu"), "rows[0].backend", "expected one of ['coreml', 'onnxruntime'"),
+        (_doc(backend="tpu"), "rows[0].backend", "expected one of ['coreml', 'executorch'"),
         (_doc(speed=1), "rows[0]", "got unknown ['speed']"),
         (
             {"format": FORMAT, "rows": [{"scheme": "4:8", "nfe": 1}]},

@@ -42,7 +42,7 @@ from .params import params_read
 from .spec import Component, PolicySpec
 
 Progress = Callable[[str], None]
-EXPORTING = ("onnxruntime", "coreml")  # backends that trace the graph before running it
+EXPORTING = ("onnxruntime", "coreml", "executorch")  # backends that trace the graph first
 
 
 @dataclass

@@ -7,7 +7,9 @@ calls (fewer when ``budget_s`` runs out, never fewer than ``min_repeats``), medi
 
 * :class:`TorchBackend` -- eager PyTorch, CPU (CUDA when available);
 * :class:`OnnxRuntimeBackend` -- ONNX Runtime, CPU EP (CUDA EP when installed and a GPU is there);
-* :class:`CoreMLBackend` -- Core ML, macOS only; elsewhere ``unavailable_reason()`` says why.
+* :class:`CoreMLBackend` -- Core ML, macOS only; elsewhere ``unavailable_reason()`` says why;
+* :class:`ExecuTorchBackend` -- ExecuTorch with the XNNPACK delegate (fp32, or int8), CPU; an
+  optional install (``pip install 'policyprune[executorch]'``), else ``unavailable_reason()``.
 
 Example:
     >>> import torch
@@ -192,7 +194,7 @@ class Backend:
     """Base class: ``name``, ``unavailable_reason()``, ``prepare(graph)``, ``measure(runner)``.
 
     >>> sorted(BACKENDS)
-    ['coreml', 'onnxruntime', 'torch']
+    ['coreml', 'executorch', 'onnxruntime', 'torch']
     """
 
     name: ClassVar[str] = ""
@@ -406,8 +408,105 @@ class CoreMLBackend(Backend):
         return None  # Core ML schedules its own compute units
 
 
+class _ExecuTorchCall:
+    """The runner's call: the program exported at the feeds' batch (static shapes), built by
+    ``ensure`` outside the timed region."""
+
+    def __init__(self, backend: ExecuTorchBackend, graph: GraphModule, workdir: Path) -> None:
+        self.backend, self.graph, self.workdir = backend, graph, workdir
+        self.programs: dict[int, Any] = {}
+
+    def ensure(self, batch: int) -> Any:
+        if batch not in self.programs:
+            from ..deploy.executorch import export_executorch, load_executorch
+
+            name = f"{type(self.graph).__name__}_{id(self.graph):x}_b{batch}"
+            path = self.workdir / f"{name}.{self.backend.precision}.pte"
+            start = time.perf_counter()
+            export_executorch(self.graph, path, self.backend.precision, batch=batch)
+            self.backend.export_seconds[str(path)] = time.perf_counter() - start
+            self.programs[batch] = load_executorch(path, threads=self.backend.threads)
+        return self.programs[batch]
+
+    def __call__(self, feeds: list[Tensor]) -> Any:
+        batch = int(feeds[0].shape[self.graph.batch_axes[self.graph.input_names[0]]])
+        return self.ensure(batch)(feeds)
+
+
+class ExecuTorchBackend(Backend):
+    """ExecuTorch, XNNPACK delegate, CPU: fp32 (what ``analyze`` runs) or ``precision="int8"``
+    (PT2E, calibrated on random example inputs).
+
+    Programs have static shapes: ``prepare`` exports at batch 1 and ``measure`` exports again
+    (outside timing) when the inputs have another batch. ``threads`` sizes ExecuTorch's
+    process-wide threadpool before a program is loaded (XNNPACK keeps the pool it was loaded
+    with; ``None`` leaves the default, one thread per core); ops XNNPACK does not take run on
+    the single-threaded portable kernels.
+
+    >>> b = ExecuTorchBackend(threads=1)
+    >>> r = b.unavailable_reason()
+    >>> r is None or "pip install 'policyprune[executorch]'" in r
+    True
+    """
+
+    name = "executorch"
+
+    def __init__(
+        self, threads: int | None = None, device: str | None = None, precision: str = "fp32"
+    ) -> None:
+        from ..deploy.executorch import PRECISIONS
+
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision: expected one of {list(PRECISIONS)}, got {precision!r}")
+        super().__init__(threads, device or "cpu (xnnpack)")
+        self.precision = precision
+
+    def unavailable_reason(self) -> str | None:
+        from ..deploy.executorch import executorch_unavailable_reason
+
+        return executorch_unavailable_reason()
+
+    def describe(self) -> dict[str, Any]:
+        from ..deploy.executorch import executorch_version
+
+        return {**super().describe(), "version": executorch_version(), "precision": self.precision}
+
+    def prepare(self, graph: GraphModule, workdir: str | os.PathLike | None = None) -> Runner:
+        reason = self.unavailable_reason()
+        if reason is not None:
+            raise RuntimeError(reason)
+        call = _ExecuTorchCall(self, graph, Path(workdir or "."))
+        call.ensure(1)  # export errors surface here, and the export is timed as preparation
+        return Runner(call)
+
+    def convert_inputs(self, inputs: Mapping[str, Tensor]) -> Any:
+        return [v.detach().cpu().contiguous() for v in inputs.values()]
+
+    def measure(
+        self,
+        runner: Runner,
+        inputs: Mapping[str, Tensor],
+        *,
+        warmup: int = 2,
+        repeats: int = 10,
+        budget_s: float | None = None,
+    ) -> LatencyStats:
+        call = runner.call
+        if isinstance(call, _ExecuTorchCall) and inputs:
+            first = call.graph.input_names[0]
+            call.ensure(int(inputs[first].shape[call.graph.batch_axes[first]]))
+        return super().measure(runner, inputs, warmup=warmup, repeats=repeats, budget_s=budget_s)
+
+    def effective_threads(self) -> int | None:
+        if self.threads is not None:
+            return self.threads
+        from ..deploy.executorch import executorch_threads
+
+        return executorch_threads()
+
+
 BACKENDS: dict[str, type[Backend]] = {
-    b.name: b for b in (TorchBackend, OnnxRuntimeBackend, CoreMLBackend)
+    b.name: b for b in (TorchBackend, OnnxRuntimeBackend, CoreMLBackend, ExecuTorchBackend)
 }
 
 
@@ -442,6 +541,7 @@ __all__ = [
     "BACKENDS",
     "Backend",
     "CoreMLBackend",
+    "ExecuTorchBackend",
     "LatencyStats",
     "OnnxRuntimeBackend",
     "Runner",

@@ -46,8 +46,13 @@ from ..errors import InvalidValue, ValidationError, is_int, is_real
 
 FORMAT = "policyprune.latency-table/1"
 #: the precision each backend runs in through :func:`policyprune.bench.analyze` (Core ML's
-#: backend converts to an FP16 mlprogram; ONNX export and torch are FP32)
-MEASURED_PRECISION = {"torch": "fp32", "onnxruntime": "fp32", "coreml": "fp16"}
+#: backend converts to an FP16 mlprogram; ONNX export, ExecuTorch's and torch are FP32)
+MEASURED_PRECISION = {
+    "torch": "fp32",
+    "onnxruntime": "fp32",
+    "coreml": "fp16",
+    "executorch": "fp32",
+}
 #: bits per weight, used to rank precisions (more bits: less compressed)
 PRECISION_BITS = {"fp32": 32, "fp16": 16, "bf16": 16, "int8": 8}
 #: pareto keys and whether larger is better

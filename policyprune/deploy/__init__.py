@@ -22,6 +22,12 @@ from __future__ import annotations
 
 from .api import FORMATS, ExportResult, export
 from .coreml import CoreMLSpec, coreml_spec, coreml_unavailable_reason, export_coreml
+from .executorch import (
+    ExecuTorchSpec,
+    executorch_unavailable_reason,
+    export_executorch,
+    load_executorch,
+)
 from .loop import LoopStepGraph, export_loop_onnx, run_loop
 from .onnx import ExportError, OnnxSpec, TensorInfo, export_onnx, onnx_spec, ort_session
 from .parity import Parity, ParityError, check_parity
@@ -35,6 +41,7 @@ __all__ = [
     "CoreMLSpec",
     "DenoiserGraph",
     "ExportError",
+    "ExecuTorchSpec",
     "ExportResult",
     "LoopStepGraph",
     "OnnxSpec",
@@ -51,9 +58,12 @@ __all__ = [
     "coreml_spec",
     "coreml_unavailable_reason",
     "export",
+    "executorch_unavailable_reason",
     "export_coreml",
+    "export_executorch",
     "export_loop_onnx",
     "export_policy",
+    "load_executorch",
     "executed_steps",
     "export_onnx",
     "onnx_spec",
