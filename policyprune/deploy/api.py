@@ -96,6 +96,19 @@ def _onnx(
     return dataclasses.replace(spec, path=str(path)), parity, "onnxruntime CPU vs torch"
 
 
+def ort_parity(
+    path: Path, graph: Any, draws: int, tol: float, strict: bool, what: str
+) -> tuple[OnnxSpec, Parity]:
+    """The ONNX file at ``path`` run in ONNX Runtime against ``graph`` (its torch reference,
+    same inputs) on ``draws`` draws; raises :class:`ParityError` above ``tol`` when ``strict``.
+    Callers run it on the temp file, so a graph that fails never appears at its final path."""
+    session = ort_session(path, threads=1)
+    parity = check_parity(graph, lambda feeds: run_session(session, feeds), draws=draws, tol=tol)
+    if strict:
+        parity.check(what)
+    return onnx_spec(path), parity
+
+
 def _onnx_loop(
     sampler: nn.Module,
     cond: Conditioning | None,
@@ -113,13 +126,7 @@ def _onnx_loop(
             graph = export_loop_onnx(sampler, tmp, cond, optimize=optimize, opset=opset)
         except NotImplementedError as err:
             raise InvalidValue("loop", "a sampler with a loop form", "True", str(err)) from err
-        session = ort_session(tmp, threads=1)
-        parity = check_parity(
-            graph, lambda feeds: run_session(session, feeds), draws=draws, tol=tol
-        )
-        if strict:
-            parity.check(f"ONNX loop export to {path}")
-        spec = onnx_spec(tmp)
+        spec, parity = ort_parity(tmp, graph, draws, tol, strict, f"ONNX loop export to {path}")
     note = "onnxruntime CPU vs torch; the steps as an ONNX Loop over one step graph"
     return dataclasses.replace(spec, path=str(path)), parity, note, graph
 

@@ -59,16 +59,13 @@ from ..adapter import Conditioning
 from ..atomic import atomic_path, check_output_path
 from ..errors import InvalidType, InvalidValue, ValidationError
 from ..inputs import resize_batch
-from .api import FORMATS, ExportResult, Format, _coreml, _onnx, check_not_gated
+from .api import FORMATS, ExportResult, Format, _coreml, _onnx, check_not_gated, ort_parity
 from .onnx import (
     OnnxSpec,
     export_onnx,
-    onnx_spec,
-    ort_session,
     root_cause,
-    run_session,
 )
-from .parity import TOLERANCE, Parity, check_parity
+from .parity import TOLERANCE, Parity
 from .tracing import quiet, traceable
 from .wrap import (
     RESERVED,
@@ -978,13 +975,9 @@ def _onnx_loop(
     with atomic_path(path, "ONNX path") as tmp:
         onnx.save(model, str(tmp))
         onnx.checker.check_model(str(tmp), full_check=False)
-        session = ort_session(tmp, threads=1)
-        parity = check_parity(
-            graph, lambda feeds: run_session(session, feeds), draws=draws, tol=tol
+        spec, parity = ort_parity(
+            tmp, graph, draws, tol, strict, f"ONNX loop export of the policy to {path}"
         )
-        if strict:
-            parity.check(f"ONNX loop export of the policy to {path}")
-        spec = onnx_spec(tmp)
     note = "onnxruntime CPU vs torch; the sampler's steps as an ONNX Loop over one step graph"
     return dataclasses.replace(spec, path=str(path)), parity, note
 
