@@ -181,6 +181,9 @@ def test_pusht_table2_maps_scheme_and_nfe_to_the_best_retention():
     doc = json.loads((ROOT / "benchmarks/pusht/results/pusht_table2.json").read_text())
     for r in doc["rows"]:
         key = (scheme_key(r["scheme"]), r["nfe"])
+        if r.get("primary_training_seed") is False:  # a second seed / variant: not a choice
+            assert q[key].source != r["cell"]
+            continue
         assert q[key].retention >= r["retention"]
     assert q[("full", 100)] == Quality(1.0, "teacher-ddpm100", None)
     # 4:8 x 4 has cm, traj, first-N and SVD-only cells: the best one wins

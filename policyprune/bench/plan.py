@@ -367,7 +367,9 @@ def quality_from_json(doc: Any, where: str = "") -> QualityTable:
     layout, ``benchmarks/pusht/results/pusht_table2.json``) or a bare list of rows. Each row
     has ``nfe`` and ``retention``; ``scheme`` (``null``: the unpruned teacher), ``cell`` and
     ``kind`` are optional; other fields are ignored. Rows whose retention is ``null`` (not
-    measured) are skipped; of several rows for one cell the best retention wins.
+    measured) are skipped, and so are rows marked ``"primary_training_seed": false`` (Table 2's
+    second training seeds and further-trained variants, reported beside the row its targets
+    read); of several rows for one cell the best retention wins.
 
     >>> q = quality_from_json({"rows": [
     ...     {"cell": "teacher", "scheme": None, "nfe": 100, "retention": 1.0},
@@ -389,7 +391,7 @@ def quality_from_json(doc: Any, where: str = "") -> QualityTable:
         for name in ("nfe", "retention"):
             if name not in row:
                 raise InvalidValue(at, f"a field {name!r}", f"the fields {sorted(row)}")
-        if row["retention"] is None:
+        if row["retention"] is None or row.get("primary_training_seed") is False:
             continue
         nfe = _number(f"{at}.nfe", row["nfe"], low=1, strict=False, integer=True)
         retention = _number(f"{at}.retention", row["retention"], low=0, strict=False)
