@@ -48,7 +48,13 @@ from torch import nn
 
 import policyprune as pp
 from policyprune.distill import TrajectoryConfig, TrajectoryDistiller
-from policyprune.distill.bank import BankBatches, ConditionWindows, build_bank, concat_banks
+from policyprune.distill.bank import (
+    BankBatches,
+    ConditionWindows,
+    bank_cpu_minutes,
+    build_bank,
+    concat_banks,
+)
 from policyprune.errors import check_int
 from policyprune.train import fit
 
@@ -117,7 +123,7 @@ def collect(sampler: nn.Module, runner: Students, starts: np.ndarray, seed: int)
 @torch.no_grad()
 def endpoint_error(d: TrajectoryDistiller, bank: dict[str, Any], n: int = 1024) -> float:
     """The student's mean endpoint loss on (up to) the first ``n`` entries of ``bank``."""
-    b = next(iter(BankBatches({**_head(bank, n)}, min(n, bank["noise"].shape[0]), seed=0)))
+    b = next(iter(BankBatches(_head(bank, n), min(n, bank["noise"].shape[0]), seed=0)))
     training = d.student.training
     d.student.eval()
     try:
@@ -220,7 +226,7 @@ class OnPolicy:
             "curve_score": score,
             "cpu_minutes": {
                 "rollouts": collect_minutes,
-                "bank": _bank_minutes(rdir / "bank"),
+                "bank": bank_cpu_minutes(rdir / "bank"),
                 "train": train_minutes,
             },
             "finished": _now(),
@@ -282,12 +288,6 @@ def _curve_point(info: dict[str, Any], row: dict[str, Any], cfg: OnPolicyConfig)
 def _savez(path: str, got: dict[str, Any]) -> None:
     with open(path, "wb") as f:  # a file object: np.savez would append ".npz" to the name
         np.savez(f, windows=got["windows"], score=got["score"], minutes=got["minutes"])
-
-
-def _bank_minutes(path: Path) -> float | None:
-    from policyprune.distill.bank import bank_cpu_minutes
-
-    return bank_cpu_minutes(path)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -917,18 +917,11 @@ def write_plot(
 
         write_plot(rows, "plan.png", pareto_front(rows), choose(rows, 2.0))
     """
-    from ..atomic import atomic_path, check_output_path
+    from ..atomic import check_output_path
+    from .report import pyplot, save_png
 
     out = check_output_path(path, "--plot path")
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError as err:
-        raise RuntimeError(
-            f"--plot needs matplotlib ({err}); install it with: pip install 'policyprune[plot]'"
-        ) from None
+    plt = pyplot()
     quality = any(r.quality is not None for r in rows)
     y_of: Callable[[PlanRow], float | None] = (
         (lambda r: r.quality) if quality else (lambda r: r.gflops)
@@ -965,11 +958,7 @@ def write_plot(
     ax.set_xlabel("latency per action chunk (ms, median)")
     ax.set_ylabel("expected retention" if quality else "GFLOPs per chunk (no quality table)")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    with atomic_path(out, "--plot path") as tmp:
-        fig.savefig(tmp, dpi=120, format="png")
-    plt.close(fig)
-    return out
+    return save_png(fig, out)
 
 
 __all__ = [

@@ -205,15 +205,8 @@ def _segment(a: Analysis, backend: str, name: str, encoders: list[str]) -> float
     return max(0.0, total - sum(_segment(a, backend, n, encoders) for n in encoders))
 
 
-def write_plot(result: Analysis | Comparison, path: str | os.PathLike) -> Path:
-    """Stacked bars per backend: one segment per encoder, then the sampler, summing to the
-    reported total. Backends with no measurement are drawn empty and labelled ``n/a``.
-
-    Sketch, not run as a doctest (needs an analyze() result)::
-
-        write_plot(result, "latency.png")
-    """
-    out = check_output_path(path, "--plot path")
+def pyplot() -> Any:
+    """``matplotlib.pyplot`` on the Agg backend, or a ``RuntimeError`` naming the extra."""
     try:
         import matplotlib
 
@@ -223,6 +216,30 @@ def write_plot(result: Analysis | Comparison, path: str | os.PathLike) -> Path:
         raise RuntimeError(
             f"--plot needs matplotlib ({err}); install it with: pip install 'policyprune[plot]'"
         ) from None
+    return plt
+
+
+def save_png(fig: Any, out: Path) -> Path:
+    """Lay out ``fig``, write it to ``out`` as a PNG atomically and close it; returns ``out``."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    with atomic_path(out, "--plot path") as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
+    plt.close(fig)
+    return out
+
+
+def write_plot(result: Analysis | Comparison, path: str | os.PathLike) -> Path:
+    """Stacked bars per backend: one segment per encoder, then the sampler, summing to the
+    reported total. Backends with no measurement are drawn empty and labelled ``n/a``.
+
+    Sketch, not run as a doctest (needs an analyze() result)::
+
+        write_plot(result, "latency.png")
+    """
+    out = check_output_path(path, "--plot path")
+    plt = pyplot()
     bars = _bars(result)
     first = bars[0][1]
     names = [c.name for c in first.components if c.role == "encoder"]
@@ -251,11 +268,7 @@ def write_plot(result: Analysis | Comparison, path: str | os.PathLike) -> Path:
         fontsize=9,
     )
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    with atomic_path(out, "--plot path") as tmp:
-        fig.savefig(tmp, dpi=120, format="png")
-    plt.close(fig)
-    return out
+    return save_png(fig, out)
 
 
 __all__ = [

@@ -27,7 +27,6 @@ Example:
 
 from __future__ import annotations
 
-import copy
 from typing import Any
 
 import numpy as np
@@ -235,7 +234,6 @@ def loop_model(
     nodes.append(
         helper.make_node("Loop", ["loop_trips", "loop_true", "loop_x0"], ["action"], body=body)
     )
-    template = step_model
     inputs = []
     for name, value in outer._examples.items():
         shape = ["batch" if i == outer.batch_axes[name] else d for i, d in enumerate(value.shape)]
@@ -248,8 +246,8 @@ def loop_model(
         [helper.make_tensor_value_info("action", dtype, out_shape)],
         initializer=inits,
     )
-    model = helper.make_model(graph, opset_imports=list(template.opset_import))
-    model.ir_version = template.ir_version
+    model = helper.make_model(graph, opset_imports=list(step_model.opset_import))
+    model.ir_version = step_model.ir_version
     return model
 
 
@@ -296,7 +294,7 @@ def export_loop_onnx(
             prep = PrepareGraph(sampler.policy, sampler.adapter, cond)
             export_onnx(prep, Path(tmp) / "prep.onnx", optimize=optimize, opset=opset)
             prepare_model = _inline(onnx.load(str(Path(tmp) / "prep.onnx")))
-        model = loop_model(copy.copy(sampler), step_model, prepare_model, outer, step)
+        model = loop_model(sampler, step_model, prepare_model, outer, step)
     with atomic_path(path, "ONNX path") as out:
         onnx.save(model, str(out))
         onnx.checker.check_model(str(out), full_check=False)
