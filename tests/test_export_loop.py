@@ -140,3 +140,26 @@ def test_cli_exports_the_100_step_teacher_as_a_loop(tmp_path, capsys):
     (loop,) = [n for n in model.graph.node if n.op_type == "Loop"]
     trips = next(i for i in model.graph.initializer if i.name == loop.input[0])
     assert onnx.numpy_helper.to_array(trips) == 100
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["InlineDiT", "TransformerEncoderPolicy"])
+def test_loop_export_of_models_we_did_not_write(name, tmp_path):
+    """The generic path: a self-written inline-attention DiT and an ``nn.TransformerEncoder``
+    stack (tests/policy_stand_ins.py) with only example inputs, 100-step DDPM and 4-step DDIM."""
+    import policy_stand_ins
+
+    from policyprune.inputs import with_example_inputs
+
+    torch.manual_seed(0)
+    m = getattr(policy_stand_ins, name)(depth=4, dim=16, action=3, obs=5).eval()
+    inp = policy_stand_ins.example(batch=2, horizon=8, action=3, obs=5)
+    adapter = with_example_inputs(pp.get_adapter(m), inp)
+    schedule = DiscreteSchedule.make(100, clip_sample=1.0)
+    for sampler in (
+        DDPMSampler(m, adapter, schedule, 100),
+        DDIMSampler(m, adapter, schedule, 4, clipped_eps=True),
+    ):
+        r = pp.export(sampler, tmp_path / "g.onnx", cond=inp.cond, loop=True, parity_draws=2)
+        assert r.parity.passed and r.parity.max_abs_err <= TOL
+        assert r.spec.ops.get("Loop") == 1 and r.nfe == sampler.nfe
