@@ -424,7 +424,9 @@ def analyze(
                     "uses denoiser per call x NFE"
                 ),
             )
-        runner.time(f"sampler ({spec.network_calls} steps)", spec.sampler_graph(), spec.batch, sampler, skip)
+        runner.time(
+            f"sampler ({spec.network_calls} steps)", spec.sampler_graph(), spec.batch, sampler, skip
+        )
     return Analysis(
         model=spec.name,
         backends=names,
