@@ -471,7 +471,9 @@ def add_analyze(sub: Any) -> None:
         "--backend",
         default="torch,onnxruntime,coreml",
         help="comma-separated: torch, onnxruntime, coreml, executorch (default: the first "
-        "three; executorch needs the extra: pip install 'policyprune[executorch]')",
+        "three; executorch needs the extra: pip install 'policyprune[executorch]'), each "
+        "optionally with :precision, one column each: onnxruntime:fp16, onnxruntime:int8-dynamic, "
+        "onnxruntime:int8-static, coreml:fp32, executorch:int8",
     )
     p.add_argument(
         "--compare",
@@ -498,7 +500,15 @@ def add_analyze(sub: Any) -> None:
         "--max-graph-nfe",
         type=_nonneg_int,
         default=8,
-        help="largest NFE whose whole sampler is exported for onnxruntime/coreml",
+        help="largest NFE whose whole sampler is exported unrolled for onnxruntime/coreml/"
+        "executorch",
+    )
+    p.add_argument(
+        "--loop",
+        choices=["auto", "on", "off"],
+        default="auto",
+        help="onnxruntime's whole sampler as an ONNX Loop over one step graph: auto (default: "
+        "above --max-graph-nfe, where the sampler has a loop form), on, off",
     )
     p.add_argument("--json", metavar="PATH", help="write the result (analysis.schema.json)")
     p.add_argument("--plot", metavar="PATH.png", help="stacked latency bars per backend")
@@ -554,6 +564,7 @@ def run_analyze(args: argparse.Namespace) -> int:
         "budget_s": args.budget,
         "threads": args.threads,
         "max_graph_nfe": args.max_graph_nfe,
+        "loop": {"auto": None, "on": True, "off": False}[args.loop],
         "progress": progress,
     }
     if args.compare:
@@ -778,7 +789,8 @@ def add_plan(sub: Any) -> None:
         "--precisions",
         nargs="+",
         metavar="P",
-        help="precisions (default: the backend's, fp32 for torch / onnxruntime)",
+        help="precisions to time (default: the backend's, fp32 for torch / onnxruntime); "
+        "onnxruntime: fp32 fp16 int8-dynamic int8-static; executorch: fp32 int8",
     )
     p.add_argument(
         "--sampler",
@@ -883,7 +895,6 @@ def run_plan(args: argparse.Namespace) -> int:
 
     from .bench.latency import BACKENDS, parse_backends
     from .bench.plan import (
-        MEASURED_PRECISION,
         LatencyTable,
         MeasurementFailed,
         choose,
@@ -905,6 +916,11 @@ def run_plan(args: argparse.Namespace) -> int:
             raise CLIError(str(err)) from None
         if len(names) != 1:
             raise CLIError(f"--backend: expected one backend, got {args.backend!r}")
+        if ":" in names[0]:
+            raise CLIError(
+                f"--backend {args.backend}: give the backend's name only and the precisions "
+                "with --precisions (e.g. --backend onnxruntime --precisions fp32 int8-dynamic)"
+            )
         args.backend = names[0]
     schemes = _plan_schemes(args.schemes)
     if args.score not in METHODS:
@@ -929,11 +945,12 @@ def run_plan(args: argparse.Namespace) -> int:
         reason = BACKENDS[backend](threads=args.threads).unavailable_reason()
         if reason:
             raise CLIError(f"--backend {backend}: {reason}")
-        native = MEASURED_PRECISION[backend]
-        if args.precisions is not None and args.precisions != [native]:
+        allowed = list(BACKENDS[backend].precisions)
+        bad = [p for p in args.precisions or [] if p not in allowed]
+        if bad:
             raise CLIError(
-                f"--precisions {' '.join(args.precisions)}: {backend} is measured in {native} "
-                "only (the precision analyze runs it in)"
+                f"--precisions {' '.join(args.precisions)}: {backend} runs in {allowed} "
+                f"(got {', '.join(bad)})"
             )
         err = Console(stderr=True)
         progress = (

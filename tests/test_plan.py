@@ -380,7 +380,8 @@ def test_cli_budget_nobody_meets_is_exit_1_and_names_the_fastest(saved, capsys):
         (["--measurement", "no-such.json"], "no-such.json: no such latency table"),
         (["--quality", "no-such.json"], "no-such.json: no such quality table"),
         (["dp-t", "--measurement", "t.json"], "--measurement reads a saved table"),
-        (["--precisions", "fp16"], "--precisions fp16: onnxruntime is measured in fp32 only"),
+        (["--precisions", "int4"], "--precisions int4: onnxruntime runs in ['fp32', 'fp16',"),
+        (["--backend", "ort:int8-dynamic"], "give the backend's name only"),
     ],
 )
 def test_cli_bad_input_is_one_line_exit_2(capsys, argv, message):
@@ -420,8 +421,12 @@ def tiny_spec():
 
 def test_measure_checks_its_arguments():
     spec = tiny_spec()
-    with pytest.raises(InvalidValue, match="precisions: expected \\['fp32'\\]"):
-        measure(spec, ["2:2"], [1], ORT, precisions=["fp16"])
+    with pytest.raises(InvalidValue, match="precisions: expected a list of \\['fp32'\\]"):
+        measure(spec, ["2:2"], [1], "torch", precisions=["fp16"])
+    with pytest.raises(InvalidValue, match="precisions: expected a list of \\['fp32', 'fp16'"):
+        measure(spec, ["2:2"], [1], ORT, precisions=["int4"])
+    with pytest.raises(InvalidValue, match="backend: expected one backend name"):
+        measure(spec, ["2:2"], [1], "onnxruntime:fp16")
     with pytest.raises(InvalidValue, match="scheme: expected an N:M scheme that tiles"):
         measure(spec, ["1:4"], [1], "torch")
     with pytest.raises(InvalidValue, match="nfe: expected an integer >= 1"):

@@ -6,9 +6,11 @@ Totals (per backend):
 
 * ``denoiser total`` = denoiser latency per call x NFE (the paper's "Total Latency" for DT);
 * ``sampler`` = the whole K-step sampler timed as one call (one graph on ONNX Runtime /
-  Core ML; the eager loop in torch). It is built only up to ``max_graph_nfe`` steps on the
-  exporting backends: the unrolled export grows linearly with NFE (~30 s per step for DP-T on
-  a small CPU), so a 100-step DDPM teacher is reported per call x NFE there;
+  Core ML / ExecuTorch; the eager loop in torch). Up to ``max_graph_nfe`` steps the graph is
+  unrolled; above it ONNX Runtime gets the loop form (one step graph inside an ONNX ``Loop``,
+  :mod:`policyprune.deploy.loop`: export time independent of the steps) where the sampler has
+  one, and the other exporting backends (whose unrolled export grows linearly with NFE, ~30 s
+  per step for DP-T on a small CPU) report the total as per call x NFE; ``loop=`` overrides;
 * ``total`` = encoders + sampler when measured, else encoders + prepare + denoiser total.
 
 Usage (it times every component, seconds to minutes, so it is not run here)::
@@ -37,7 +39,7 @@ from ..deploy.tracing import traceable
 from ..deploy.wrap import GraphModule
 from ..errors import InvalidType
 from .flops import FLOPS_NOTE, count_flops
-from .latency import BACKENDS, Backend, LatencyStats, parse_backends
+from .latency import Backend, LatencyStats, get_backend, parse_backends
 from .params import params_read
 from .spec import Component, PolicySpec
 
@@ -129,6 +131,8 @@ class SamplerResult(Timed):
 
     kind: str = ""
     nfe: int = 0
+    #: per exporting backend, how the timed graph was built: "unrolled" or "loop"
+    graph_form: dict[str, str] = field(default_factory=dict)
 
 
 @dataclass
@@ -195,6 +199,7 @@ class Analysis:
                     6,
                 ),
                 **self.sampler.latency_json(bs),
+                "graph_form": dict(self.sampler.graph_form),
             },
             "denoiser_total_ms": {b: _round(self.denoiser_total_ms(b)) for b in bs} if den else {},
             "total_latency_ms": {b: _round(self.total_latency_ms(b)) for b in bs},
@@ -307,7 +312,7 @@ class _Runner:
         self.backends = backends
         self.warmup, self.repeats, self.budget_s = warmup, repeats, budget_s
         self.workdir, self.progress = workdir, progress
-        self.reasons = {b.name: b.unavailable_reason() for b in backends}
+        self.reasons = {b.key: b.unavailable_reason() for b in backends}
         self.seed = seed
 
     def time(
@@ -317,24 +322,40 @@ class _Runner:
         batch: int,
         out: Timed,
         skip: dict[str, str] | None = None,
+        loop: frozenset[str] = frozenset(),
     ) -> None:
+        """Time ``graph`` on every backend into ``out``; backends whose key is in ``loop`` get
+        the sampler's loop form (:meth:`OnnxRuntimeBackend.prepare_loop`)."""
         gen = torch.Generator().manual_seed(self.seed)
         inputs = graph.example_inputs(batch=batch, generator=gen)
         for b in self.backends:
-            reason = self.reasons[b.name] or (skip or {}).get(b.name)
+            key = b.key
+            reason = self.reasons[key] or (skip or {}).get(key)
             if reason:
-                out.latency[b.name], out.unavailable[b.name] = None, reason
+                out.latency[key], out.unavailable[key] = None, reason
                 continue
-            self.progress(f"{label}: {b.name}" + (" (exporting)" if b.name in EXPORTING else ""))
+            how = " (exporting a loop graph)" if key in loop else " (exporting)"
+            self.progress(f"{label}: {key}" + (how if b.name in EXPORTING else ""))
             try:
                 start = time.perf_counter()
-                runner = b.prepare(graph, self.workdir)
-                out.prepare_s[b.name] = time.perf_counter() - start
-                out.latency[b.name] = b.measure(
+                prepare = b.prepare_loop if key in loop else b.prepare
+                runner = prepare(graph, self.workdir)
+                out.prepare_s[key] = time.perf_counter() - start
+                out.latency[key] = b.measure(
                     runner, inputs, warmup=self.warmup, repeats=self.repeats, budget_s=self.budget_s
                 )
+                if isinstance(out, SamplerResult) and b.name in EXPORTING:
+                    out.graph_form[key] = "loop" if key in loop else "unrolled"
             except Exception as err:  # noqa: BLE001 - one backend failing must not stop the rest
-                out.latency[b.name], out.unavailable[b.name] = None, _failure(err)
+                out.latency[key], out.unavailable[key] = None, _failure(err)
+
+
+def _has_loop_form(sampler: torch.nn.Module) -> bool:
+    try:
+        sampler.loop_table()
+    except (NotImplementedError, AttributeError):
+        return False
+    return True
 
 
 def _component_result(comp: Component, batch: int, seed: int) -> ComponentResult:
@@ -363,6 +384,7 @@ def analyze(
     budget_s: float | None = 5.0,
     threads: int | None = 1,
     max_graph_nfe: int = 8,
+    loop: bool | None = None,
     workdir: str | os.PathLike | None = None,
     progress: Progress | None = None,
     seed: int = 0,
@@ -379,8 +401,11 @@ def analyze(
         warmup, repeats, budget_s: per graph: untimed calls, max timed calls, and the time
             after which timing stops early (never below 3 timed calls).
         threads: intra-op threads for torch and ONNX Runtime (None: the runtime's default).
-        max_graph_nfe: the largest NFE whose whole sampler is exported for ONNX Runtime /
-            Core ML (torch always times the eager loop).
+        max_graph_nfe: the largest NFE whose whole sampler is exported unrolled for ONNX
+            Runtime / Core ML / ExecuTorch (torch always times the eager loop).
+        loop: ONNX Runtime's whole-sampler graph in loop form: ``None`` (default) above
+            ``max_graph_nfe`` when the sampler has a loop form, ``True`` always (a sampler
+            without one is reported unavailable there), ``False`` never.
         workdir: where exported graphs go (default: a temporary directory, removed after).
         progress: called with a short line before each measurement.
 
@@ -403,8 +428,10 @@ def analyze(
     names = parse_backends(list(backends) if not isinstance(backends, str) else backends)
     if max_graph_nfe < 0:
         raise ValueError(f"max_graph_nfe: expected an integer >= 0, got {max_graph_nfe}")
+    if loop is not None and not isinstance(loop, bool):
+        raise InvalidType("loop", "True, False or None", type(loop).__name__)
     progress = progress or (lambda _msg: None)
-    objs = [BACKENDS[n](threads=threads) for n in names]
+    objs = [get_backend(n, threads=threads) for n in names]
     with tempfile.TemporaryDirectory(prefix="policyprune-analyze-") as tmp:
         runner = _Runner(objs, warmup, repeats, budget_s, str(workdir or tmp), progress, seed)
         results = []
@@ -414,18 +441,29 @@ def analyze(
             runner.time(comp.name, comp.graph, spec.batch, res)
             results.append(res)
         sampler = SamplerResult(kind=spec.sampler_kind, nfe=spec.network_calls)
+        too_long = spec.network_calls > max_graph_nfe
+        looped = loop is True or (loop is None and too_long and _has_loop_form(spec.sampler))
+        loop_keys = frozenset(b.key for b in objs if b.name == "onnxruntime") if looped else None
         skip = {}
-        if spec.network_calls > max_graph_nfe:
-            skip = dict.fromkeys(
-                EXPORTING,
-                (
+        for b in objs:
+            if b.name not in EXPORTING or (loop_keys and b.key in loop_keys):
+                continue
+            if too_long:
+                skip[b.key] = (
                     f"whole-sampler graph not built for NFE {spec.network_calls} > max_graph_nfe "
                     f"{max_graph_nfe} (the unrolled export grows linearly with NFE); the total "
                     "uses denoiser per call x NFE"
-                ),
-            )
+                )
+        if looped and not _has_loop_form(spec.sampler):
+            for key in loop_keys or ():
+                skip[key] = f"loop=True: {type(spec.sampler).__name__} has no loop form"
         runner.time(
-            f"sampler ({spec.network_calls} steps)", spec.sampler_graph(), spec.batch, sampler, skip
+            f"sampler ({spec.network_calls} steps)",
+            spec.sampler_graph(),
+            spec.batch,
+            sampler,
+            skip,
+            loop_keys or frozenset(),
         )
     return Analysis(
         model=spec.name,
@@ -436,7 +474,7 @@ def analyze(
         sampler=sampler,
         machine={
             **machine_info(threads),
-            "backends": [b.describe() for b in objs if runner.reasons[b.name] is None],
+            "backends": [b.describe() for b in objs if runner.reasons[b.key] is None],
         },
         settings={
             "warmup": warmup,
@@ -444,6 +482,7 @@ def analyze(
             "budget_s": budget_s,
             "threads": threads,
             "max_graph_nfe": max_graph_nfe,
+            "loop": loop,
             "seed": seed,
         },
         notes=list(spec.notes),

@@ -11,6 +11,12 @@ calls (fewer when ``budget_s`` runs out, never fewer than ``min_repeats``), medi
 * :class:`ExecuTorchBackend` -- ExecuTorch with the XNNPACK delegate (fp32, or int8), CPU; an
   optional install (``pip install 'policyprune[executorch]'``), else ``unavailable_reason()``.
 
+A backend runs in one precision; a name ``"backend:precision"`` (``"onnxruntime:int8-dynamic"``,
+``"executorch:int8"``) picks another than its default (:data:`PRECISIONS`), and each such name
+is its own column in ``analyze``'s tables. ONNX Runtime's quantised precisions export the fp32
+graph and quantise it with :func:`policyprune.deploy.quantize.quantize_onnx` (``int8-static``
+calibrated on the graph's random example inputs: enough for latency, not for accuracy).
+
 Example:
     >>> import torch
     >>> from policyprune.deploy.wrap import TensorCall
@@ -198,13 +204,33 @@ class Backend:
     """
 
     name: ClassVar[str] = ""
+    #: the precisions the backend can run in, its default first
+    precisions: ClassVar[tuple[str, ...]] = ("fp32",)
 
-    def __init__(self, threads: int | None = None, device: str | None = None) -> None:
+    def __init__(
+        self, threads: int | None = None, device: str | None = None, precision: str | None = None
+    ) -> None:
         if threads is not None and threads < 1:
             raise ValueError(f"threads: expected an integer >= 1, got {threads}")
+        precision = self.precisions[0] if precision is None else precision
+        if precision not in self.precisions:
+            raise ValueError(
+                f"precision: expected one of {list(self.precisions)} for {self.name}, "
+                f"got {precision!r}"
+            )
         self.threads = threads
         self.device = device or self.default_device()
+        self.precision = precision
         self.export_seconds: dict[str, float] = {}
+
+    @property
+    def key(self) -> str:
+        """The column name: ``name``, or ``name:precision`` when not the default precision.
+
+        >>> OnnxRuntimeBackend(precision="int8-dynamic").key, TorchBackend().key
+        ('onnxruntime:int8-dynamic', 'torch')
+        """
+        return backend_key(self.name, self.precision)
 
     @staticmethod
     def default_device() -> str:
@@ -216,8 +242,13 @@ class Backend:
         return None
 
     def describe(self) -> dict[str, Any]:
-        """Name, device, threads and runtime version (for the report's machine section)."""
-        return {"name": self.name, "device": self.device, "threads": self.threads}
+        """Name, device, threads, precision and runtime version (the report's machine section)."""
+        return {
+            "name": self.key,
+            "device": self.device,
+            "threads": self.threads,
+            "precision": self.precision,
+        }
 
     def prepare(self, graph: GraphModule, workdir: str | os.PathLike | None = None) -> Runner:
         """A runner for ``graph``: ``runner(backend_inputs)`` runs one call."""
@@ -310,6 +341,7 @@ class OnnxRuntimeBackend(Backend):
     """
 
     name = "onnxruntime"
+    precisions = ("fp32", "fp16", "int8-dynamic", "int8-static")
 
     @staticmethod
     def default_device() -> str:
@@ -334,11 +366,44 @@ class OnnxRuntimeBackend(Backend):
         return {**super().describe(), "version": ort.__version__}
 
     def prepare(self, graph: GraphModule, workdir: str | os.PathLike | None = None) -> Runner:
-        from ..deploy.onnx import export_onnx, ort_session
+        from ..deploy.onnx import export_onnx
 
         path = Path(workdir or ".") / f"{type(graph).__name__}_{id(graph):x}.onnx"
         start = time.perf_counter()
         export_onnx(graph, path)
+        return self._session(graph, path, start)
+
+    def prepare_loop(self, graph: GraphModule, workdir: str | os.PathLike | None = None) -> Runner:
+        """Like :meth:`prepare` for a :class:`~policyprune.deploy.wrap.SamplerGraph`, exported in
+        loop form (:func:`policyprune.deploy.loop.export_loop_onnx`): one step graph inside an
+        ONNX ``Loop``, same inputs. Raises ``NotImplementedError`` for a sampler without one."""
+        from ..deploy.loop import export_loop_onnx
+
+        path = Path(workdir or ".") / f"{type(graph).__name__}_{id(graph):x}.loop.onnx"
+        start = time.perf_counter()
+        # the step graph is quantised before it goes into the loop body (ORT's quantiser
+        # would leave a Loop body in fp32)
+        export_loop_onnx(graph.sampler, path, graph.condition(), precision=self.precision)
+        return self._session(graph, path, start, quantized=True)
+
+    def _session(
+        self, graph: GraphModule, path: Path, start: float, quantized: bool = False
+    ) -> Runner:
+        from ..deploy.onnx import ort_session
+
+        if self.precision != "fp32" and not quantized:
+            from ..deploy.quantize import quantize_onnx
+
+            src, path = path, path.with_suffix(f".{self.precision}.onnx")
+            calibration = None
+            if self.precision == "int8-static":  # random example inputs: latency, not accuracy
+                calibration = [
+                    self.convert_inputs(
+                        graph.example_inputs(batch=1, generator=torch.Generator().manual_seed(i))
+                    )
+                    for i in range(4)
+                ]
+            quantize_onnx(src, path, self.precision, calibration=calibration, draws=2)
         self.export_seconds[str(path)] = time.perf_counter() - start
         session = ort_session(path, threads=self.threads, device=self.device)
         return Runner(lambda feeds: session.run(None, feeds))
@@ -358,16 +423,16 @@ class CoreMLBackend(Backend):
     """
 
     name = "coreml"
+    precisions = ("fp16", "fp32")
 
     def __init__(
         self,
         threads: int | None = None,
         device: str | None = None,
-        precision: str = "fp16",
+        precision: str | None = None,
         compute_units: str = "ALL",
     ) -> None:
-        super().__init__(threads, device or "ane/gpu/cpu (compute_units=ALL)")
-        self.precision = precision
+        super().__init__(threads, device or "ane/gpu/cpu (compute_units=ALL)", precision)
         self.compute_units = compute_units
 
     def unavailable_reason(self) -> str | None:
@@ -383,7 +448,7 @@ class CoreMLBackend(Backend):
         return None
 
     def describe(self) -> dict[str, Any]:
-        return {**super().describe(), "precision": self.precision, "threads": None}
+        return {**super().describe(), "threads": None}
 
     def prepare(self, graph: GraphModule, workdir: str | os.PathLike | None = None) -> Runner:
         from ..deploy.coreml import export_coreml, load_coreml
@@ -450,16 +515,12 @@ class ExecuTorchBackend(Backend):
     """
 
     name = "executorch"
+    precisions = ("fp32", "int8")
 
     def __init__(
-        self, threads: int | None = None, device: str | None = None, precision: str = "fp32"
+        self, threads: int | None = None, device: str | None = None, precision: str | None = None
     ) -> None:
-        from ..deploy.executorch import PRECISIONS
-
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision: expected one of {list(PRECISIONS)}, got {precision!r}")
-        super().__init__(threads, device or "cpu (xnnpack)")
-        self.precision = precision
+        super().__init__(threads, device or "cpu (xnnpack)", precision)
 
     def unavailable_reason(self) -> str | None:
         from ..deploy.executorch import executorch_unavailable_reason
@@ -469,7 +530,7 @@ class ExecuTorchBackend(Backend):
     def describe(self) -> dict[str, Any]:
         from ..deploy.executorch import executorch_version
 
-        return {**super().describe(), "version": executorch_version(), "precision": self.precision}
+        return {**super().describe(), "version": executorch_version()}
 
     def prepare(self, graph: GraphModule, workdir: str | os.PathLike | None = None) -> Runner:
         reason = self.unavailable_reason()
@@ -510,31 +571,73 @@ BACKENDS: dict[str, type[Backend]] = {
 }
 
 
-def parse_backends(spec: str | list[str]) -> list[str]:
-    """``"torch,onnxruntime"`` -> names, checked against :data:`BACKENDS` (aliases: ort).
+def backend_key(name: str, precision: str) -> str:
+    """``name`` for the backend's default precision, else ``name:precision``.
 
-    >>> parse_backends("torch, ort")
-    ['torch', 'onnxruntime']
+    >>> backend_key("onnxruntime", "fp32"), backend_key("executorch", "int8")
+    ('onnxruntime', 'executorch:int8')
+    """
+    return name if precision == BACKENDS[name].precisions[0] else f"{name}:{precision}"
+
+
+def split_key(key: str) -> tuple[str, str]:
+    """``(backend name, precision)`` of a column name from :func:`parse_backends`.
+
+    >>> split_key("onnxruntime:int8-static"), split_key("coreml")
+    (('onnxruntime', 'int8-static'), ('coreml', 'fp16'))
+    """
+    name, _, precision = key.partition(":")
+    return name, precision or BACKENDS[name].precisions[0]
+
+
+def parse_backends(spec: str | list[str]) -> list[str]:
+    """``"torch,onnxruntime:int8-dynamic"`` -> column names, each a backend of
+    :data:`BACKENDS` (aliases: ort) with an optional ``:precision`` of its ``precisions``
+    (the default precision is dropped from the name).
+
+    >>> parse_backends("torch, ort, ort:fp32, ORT:int8-dynamic")
+    ['torch', 'onnxruntime', 'onnxruntime:int8-dynamic']
+    >>> parse_backends("torch:int8")
+    Traceback (most recent call last):
+    ...
+    ValueError: backend: precision 'int8' of 'torch:int8': expected one of ['fp32'] for torch
     """
     items = spec.split(",") if isinstance(spec, str) else list(spec)
     aliases = {"ort": "onnxruntime", "onnx": "onnxruntime", "pytorch": "torch"}
-    names = [aliases.get(s.strip().lower(), s.strip().lower()) for s in items if s.strip()]
-    unknown = [n for n in names if n not in BACKENDS]
+    names = []
+    for item in (s.strip().lower() for s in items):
+        if not item:
+            continue
+        base, _, precision = item.partition(":")
+        names.append((aliases.get(base.strip(), base.strip()), precision.strip(), item))
+    unknown = [n for n, _, _ in names if n not in BACKENDS]
     if unknown or not names:
         raise ValueError(
-            f"backend: expected a comma-separated list of {sorted(BACKENDS)}, got {spec!r}"
+            f"backend: expected a comma-separated list of {sorted(BACKENDS)} (each optionally "
+            f"':precision'), got {spec!r}"
             + (f" (unknown: {', '.join(unknown)})" if unknown else "")
         )
-    return list(dict.fromkeys(names))
+    keys = []
+    for name, precision, item in names:
+        allowed = BACKENDS[name].precisions
+        if precision and precision not in allowed:
+            raise ValueError(
+                f"backend: precision {precision!r} of {item!r}: expected one of {list(allowed)} "
+                f"for {name}"
+            )
+        keys.append(backend_key(name, precision or allowed[0]))
+    return list(dict.fromkeys(keys))
 
 
 def get_backend(name: str, threads: int | None = None) -> Backend:
-    """A backend instance by name.
+    """A backend instance by column name (``"onnxruntime:int8-dynamic"``: that precision).
 
-    >>> get_backend("torch", threads=1).name
-    'torch'
+    >>> b = get_backend("ort:fp16", threads=1)
+    >>> b.name, b.precision, b.key
+    ('onnxruntime', 'fp16', 'onnxruntime:fp16')
     """
-    return BACKENDS[parse_backends(name)[0]](threads=threads)
+    base, precision = split_key(parse_backends(name)[0])
+    return BACKENDS[base](threads=threads, precision=precision)
 
 
 __all__ = [
@@ -546,8 +649,10 @@ __all__ = [
     "OnnxRuntimeBackend",
     "Runner",
     "TorchBackend",
+    "backend_key",
     "get_backend",
     "parse_backends",
+    "split_key",
     "summarize",
     "time_calls",
     "time_interleaved",

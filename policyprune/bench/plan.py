@@ -54,7 +54,14 @@ MEASURED_PRECISION = {
     "executorch": "fp32",
 }
 #: bits per weight, used to rank precisions (more bits: less compressed)
-PRECISION_BITS = {"fp32": 32, "fp16": 16, "bf16": 16, "int8": 8}
+PRECISION_BITS = {
+    "fp32": 32,
+    "fp16": 16,
+    "bf16": 16,
+    "int8": 8,
+    "int8-dynamic": 8,
+    "int8-static": 8,
+}
 #: pareto keys and whether larger is better
 KEY_LARGER_IS_BETTER = {
     "latency_ms": False,
@@ -698,8 +705,9 @@ def measure(
       where the whole sampler is timed as one call (torch's eager loop; exporting backends up
       to ``max_graph_nfe``), each NFE is its own analysis.
 
-    ``precisions`` must be the backend's :data:`MEASURED_PRECISION` (the only one
-    ``analyze`` runs); the table keeps precision as a column for when more are measured.
+    ``precisions``: the backend's precisions to time (default its :data:`MEASURED_PRECISION`),
+    each as the ``analyze`` column ``backend:precision`` (ONNX Runtime: ``fp16``,
+    ``int8-dynamic``, ``int8-static``; ExecuTorch: ``int8``), so every row carries its precision.
     ``settings`` records the graphs and calls timed.
 
     Usage (it exports and times graphs, seconds to minutes, so it is not run here)::
@@ -708,25 +716,29 @@ def measure(
 
     Arguments are checked before anything is built:
 
-    >>> measure(None, ["4:8"], [1], "onnxruntime", precisions=["fp16"])
+    >>> measure(None, ["4:8"], [1], "torch", precisions=["fp16"])
     Traceback (most recent call last):
     ...
-    policyprune.errors.InvalidValue: precisions: expected ['fp32'] (what analyze measures on onnxruntime), got ['fp16']
+    policyprune.errors.InvalidValue: precisions: expected a list of ['fp32'] (the precisions torch runs in), got ['fp16']
     """
     from .analysis import EXPORTING, _all_params, analyze
-    from .latency import parse_backends
+    from .latency import BACKENDS, backend_key, parse_backends
 
     names = parse_backends(backend)
-    if len(names) != 1:
-        raise InvalidValue("backend", "one backend", ",".join(names))
+    if len(names) != 1 or ":" in names[0]:
+        raise InvalidValue(
+            "backend", "one backend name (precisions go in precisions=)", ",".join(names)
+        )
     backend = names[0]
-    native = MEASURED_PRECISION[backend]
-    if precisions is not None and list(precisions) != [native]:
+    allowed = list(BACKENDS[backend].precisions)
+    precisions = [MEASURED_PRECISION[backend]] if precisions is None else list(precisions)
+    if not precisions or any(p not in allowed for p in precisions):
         raise InvalidValue(
             "precisions",
-            f"{[native]} (what analyze measures on {backend})",
+            f"a list of {allowed} (the precisions {backend} runs in)",
             list(precisions),
         )
+    precisions = list(dict.fromkeys(precisions))
     schemes = list(dict.fromkeys(normalize_scheme(s) for s in schemes))
     nfes = list(dict.fromkeys(_number("nfe", k, low=1, strict=False, integer=True) for k in nfes))
     if not schemes or not nfes:
@@ -734,6 +746,7 @@ def measure(
     say = progress or (lambda _msg: None)
     settings: dict[str, Any] = {
         "backend": backend,
+        "precisions": precisions,
         "threads": threads,
         "warmup": warmup,
         "repeats": repeats,
@@ -744,41 +757,54 @@ def measure(
         "batch": spec.batch,
     }
     kwargs = {k: settings[k] for k in ("threads", "warmup", "repeats", "budget_s", "max_graph_nfe")}
-    encoders: list[Any] | None = None
+    kwargs["loop"] = False  # above max_graph_nfe: per call x NFE (one analysis serves every NFE)
     machine: dict[str, Any] = {}
     rows: list[PlanRow] = []
     graphs = timed = 0
-    for scheme in schemes:
-        variant = _variant(spec, scheme, score)
-        depth = sum(len(g) for g in variant.adapter.block_groups(variant.policy))
-        params = sum(p.numel() for p in _all_params(variant))
-        bare = replace(variant, encoders=[], notes=list(variant.notes))
-        per_call = None  # one analysis serving every NFE timed per call x NFE
-        for nfe in nfes:
-            target = _with_nfe(variant if encoders is None else bare, sampler, nfe)
-            net_calls = target.network_calls  # a Heun step is two calls
-            whole = backend not in EXPORTING or net_calls <= max_graph_nfe
-            if whole or per_call is None:
-                say(f"{scheme} x NFE {nfe}" + ("" if whole else " (per call x NFE)"))
-                analysis = analyze(
-                    target,
-                    [backend],
-                    progress=lambda msg, s=scheme, k=nfe: say(f"  {s} x NFE {k}: {msg}"),
-                    **kwargs,
+    encoders: list[Any] | None = None
+    for precision in precisions:
+        key = backend_key(backend, precision)
+        encoders = None  # the encoders run in this precision too: timed once per precision
+        for scheme in schemes:
+            variant = _variant(spec, scheme, score)
+            depth = sum(len(g) for g in variant.adapter.block_groups(variant.policy))
+            params = sum(p.numel() for p in _all_params(variant))
+            bare = replace(variant, encoders=[], notes=list(variant.notes))
+            per_call = None  # one analysis serving every NFE timed per call x NFE
+            for nfe in nfes:
+                target = _with_nfe(variant if encoders is None else bare, sampler, nfe)
+                net_calls = target.network_calls  # a Heun step is two calls
+                whole = backend not in EXPORTING or net_calls <= max_graph_nfe
+                label = f"{scheme} x NFE {nfe}" + (f" ({precision})" if len(precisions) > 1 else "")
+                if whole or per_call is None:
+                    say(label + ("" if whole else " (per call x NFE)"))
+                    analysis = analyze(
+                        target,
+                        [key],
+                        progress=lambda msg, lab=label: say(f"  {lab}: {msg}"),
+                        **kwargs,
+                    )
+                    g, t = _timed_calls(analysis)
+                    graphs, timed = graphs + g, timed + t
+                    machine = machine or analysis.machine
+                    if encoders is None:
+                        encoders = [c for c in analysis.components if c.role == "encoder"]
+                    if not whole:
+                        per_call = analysis
+                else:
+                    analysis = per_call
+                row = _row(analysis, encoders, net_calls, key)
+                rows.append(
+                    replace(
+                        row,
+                        scheme=scheme,
+                        depth=depth,
+                        nfe=nfe,
+                        precision=precision,
+                        params=params,
+                        backend=backend,
+                    )
                 )
-                g, t = _timed_calls(analysis)
-                graphs, timed = graphs + g, timed + t
-                machine = machine or analysis.machine
-                if encoders is None:
-                    encoders = [comp for comp in analysis.components if comp.role == "encoder"]
-                if not whole:
-                    per_call = analysis
-            else:
-                analysis = per_call
-            row = _row(analysis, encoders, net_calls, backend)
-            rows.append(
-                replace(row, scheme=scheme, depth=depth, nfe=nfe, precision=native, params=params)
-            )
     settings.update(graphs_timed=graphs, timed_calls=timed)
     notes = [
         *spec.notes,

@@ -2,7 +2,8 @@
 
 The validator covers the keywords ``analysis.schema.json`` uses: ``$ref`` (local), ``type``,
 ``required``, ``properties``, ``additionalProperties``, ``items``, ``minItems``, ``enum``,
-``minimum``, ``minLength``; other keywords are ignored.
+``minimum``, ``minLength``, ``pattern`` (``re.search``, as JSON Schema); other keywords are
+ignored.
 
 Example:
     >>> validate({"model": "x"}, {"type": "object", "required": ["model", "backends"]})
@@ -12,6 +13,7 @@ Example:
 from __future__ import annotations
 
 import json
+import re
 from functools import cache
 from importlib import resources
 from typing import Any
@@ -83,6 +85,8 @@ def _check(
         errors.append(f"{where}: expected >= {schema['minimum']}, got {value}")
     if "minLength" in schema and isinstance(value, str) and len(value) < schema["minLength"]:
         errors.append(f"{where}: expected a string of length >= {schema['minLength']}")
+    if "pattern" in schema and isinstance(value, str) and not re.search(schema["pattern"], value):
+        errors.append(f"{where}: expected a string matching {schema['pattern']!r}, got {value!r}")
     if isinstance(value, (list, tuple)):
         if "minItems" in schema and len(value) < schema["minItems"]:
             errors.append(f"{where}: expected at least {schema['minItems']} items")

@@ -187,7 +187,7 @@ def loop_model(
         )
     for key, name in zip(step.cond_keys, step.prepared_names):
         body_nodes.append(helper.make_node("Identity", [source[key]], [_STEP + name]))
-    body_nodes += list(g_step.node)
+    body_nodes += _topological(list(g_step.node))
     body_nodes.append(helper.make_node("Identity", [_STEP + "x_next"], ["x_out"]))
     body = helper.make_graph(
         body_nodes,
@@ -258,10 +258,20 @@ def export_loop_onnx(
     *,
     optimize: bool = True,
     opset: int | None = None,
+    precision: str = "fp32",
+    calibration: Any = None,
 ) -> SamplerGraph:
     """Export ``sampler`` in loop form to ``path`` (atomically); returns the unrolled
     :class:`SamplerGraph` with the same inputs (the torch reference for parity). Parity is
     :func:`policyprune.export`'s job (``loop=True``), which calls this.
+
+    ``precision`` other than ``"fp32"`` (``"fp16"``, ``"int8-dynamic"``, ``"int8-static"``)
+    quantises the *step* graph with :func:`~policyprune.deploy.quantize.quantize_onnx` before
+    it goes into the loop body: ONNX Runtime's quantiser works on the top-level graph only and
+    would leave a ``Loop`` body in fp32. The once-per-chunk prepare graph stays fp32.
+    ``calibration`` (``int8-static``): feeds of the step graph's inputs (``x``, ``row``,
+    [``noise``], prepared condition); by default :func:`trajectory_feeds` (the sampler's own
+    trajectories on the example condition: the condition is not your data).
 
     Sketch, not run as a doctest (it traces a step graph, seconds)::
 
@@ -284,11 +294,14 @@ def export_loop_onnx(
     outer = SamplerGraph(sampler, cond)
     if any(v.dtype != torch.float32 for v in outer._examples.values()):
         raise ExportError("loop export: float32 condition tensors only (cast the others)")
-    cond = {**dict(zip(outer.cond_keys, outer._examples.values())), **outer.static}
+    cond = outer.condition()
     step = LoopStepGraph(sampler, cond)
     with tempfile.TemporaryDirectory() as tmp:
-        export_onnx(step, Path(tmp) / "step.onnx", optimize=optimize, opset=opset)
-        step_model = _inline(onnx.load(str(Path(tmp) / "step.onnx")))
+        step_path = Path(tmp) / "step.onnx"
+        export_onnx(step, step_path, optimize=optimize, opset=opset)
+        if precision != "fp32":
+            step_path = _quantized_step(step, step_path, precision, calibration)
+        step_model = _inline(onnx.load(str(step_path)))
         prepare_model = None
         if any(v.startswith(_PREP) for v in _prepare_outputs(sampler, outer).values()):
             prep = PrepareGraph(sampler.policy, sampler.adapter, cond)
@@ -301,6 +314,83 @@ def export_loop_onnx(
     return outer
 
 
+def trajectory_feeds(
+    step: LoopStepGraph, draws: int = 4, max_feeds: int = 32, seed: int = 0
+) -> list[dict[str, np.ndarray]]:
+    """Calibration feeds for the step graph from the sampler's own trajectories: ``draws``
+    chunks sampled in torch from random noise on the example condition, the inputs of every
+    step recorded, at most ``max_feeds`` of them kept (evenly spaced). Random step inputs
+    would calibrate ``x`` and the per-step row at values the loop never sees.
+
+    >>> from policyprune import get_adapter
+    >>> from policyprune.adapters.dpt import TransformerForDiffusion
+    >>> from policyprune.sampling import DDIMSampler
+    >>> from policyprune.sampling.schedules import DiscreteSchedule
+    >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=1,
+    ...     n_head=2, n_emb=16, causal_attn=True).eval()
+    >>> s = DDIMSampler(m, get_adapter(m), DiscreteSchedule.make(100), nfe=4)
+    >>> feeds = trajectory_feeds(LoopStepGraph(s, {"cond": torch.randn(1, 2, 4)}), draws=2)
+    >>> len(feeds), sorted(feeds[0])
+    (8, ['cond', 'row', 'x'])
+    """
+    from .onnx import to_numpy_feeds
+
+    gen = torch.Generator().manual_seed(seed)
+    table = step.sampler.loop_table()
+    feeds: list[dict[str, Tensor]] = []
+    with torch.no_grad():
+        for _ in range(draws):
+            inputs = step.example_inputs(batch=1, generator=gen)
+            x = torch.randn(inputs["x"].shape, generator=gen) * step.sampler.loop_init_scale
+            for k in range(table.shape[0]):
+                inputs = {**inputs, "x": x, "row": table[k].to(x.dtype)}
+                if step.uses_noise:
+                    inputs["noise"] = torch.randn(x.shape, generator=gen)
+                feeds.append(dict(inputs))
+                x = step(*inputs.values())
+    keep = np.unique(np.linspace(0, len(feeds) - 1, min(max_feeds, len(feeds))).round())
+    return [to_numpy_feeds(feeds[int(i)]) for i in keep]
+
+
+def _quantized_step(step: LoopStepGraph, path: Any, precision: str, calibration: Any) -> Any:
+    """The step graph at ``path`` quantised to ``precision`` (a sibling file)."""
+    from .quantize import quantize_onnx
+
+    if precision == "int8-static" and calibration is None:
+        calibration = trajectory_feeds(step)
+    out = path.with_suffix(f".{precision}.onnx")
+    quantize_onnx(path, out, precision, calibration=calibration, draws=2)
+    return out
+
+
+def _topological(nodes: list[Any]) -> list[Any]:
+    """``nodes`` in an order where every node comes after the nodes whose outputs it reads
+    (ORT's fp16 converter appends its input casts at the end; the checker wants order)."""
+    producer = {out: i for i, n in enumerate(nodes) for out in n.output if out}
+    done: set[int] = set()
+    order: list[Any] = []
+
+    def visit(i: int) -> None:
+        stack = [(i, iter(nodes[i].input))]
+        done.add(i)
+        while stack:
+            j, inputs = stack[-1]
+            for name in inputs:
+                k = producer.get(name)
+                if k is not None and k not in done:
+                    done.add(k)
+                    stack.append((k, iter(nodes[k].input)))
+                    break
+            else:
+                stack.pop()
+                order.append(nodes[j])
+
+    for i in range(len(nodes)):
+        if i not in done:
+            visit(i)
+    return order
+
+
 def _inline(model: Any) -> Any:
     """``model`` with its local functions inlined (the loop body cannot carry functions)."""
     if len(model.functions):
@@ -310,4 +400,11 @@ def _inline(model: Any) -> Any:
     return model
 
 
-__all__ = ["LoopStepGraph", "export_loop_onnx", "loop_model", "loop_noise", "run_loop"]
+__all__ = [
+    "LoopStepGraph",
+    "export_loop_onnx",
+    "loop_model",
+    "loop_noise",
+    "run_loop",
+    "trajectory_feeds",
+]

@@ -83,6 +83,10 @@ _QUANT_OPS = frozenset(
 _BATCHES = (1, 3)  # error-report batches when the graph has a dynamic axis (as export's parity)
 
 
+#: ops whose bodies are subgraphs (ORT's int8 quantisers do not enter them)
+_SUBGRAPH_OPS = frozenset({"Loop", "Scan", "If"})
+
+
 class QuantizeError(ExportError):
     """ONNX Runtime's quantiser failed, or its copy does not load, changes the graph's inputs /
     outputs, or gives non-finite numbers; ``dst`` was not changed.
@@ -591,6 +595,16 @@ def quantize_onnx(
     if out.resolve() == source.resolve():
         raise InvalidValue(
             "dst", "a path other than src (the fp32 graph is the reference)", str(out)
+        )
+    bodies = sorted(_SUBGRAPH_OPS & set(spec.ops))
+    if bodies and precision != "fp16":
+        # ORT's quantisers rewrite the top-level graph only: a Loop body would stay fp32
+        raise InvalidValue(
+            "src",
+            "a graph without control-flow bodies for int8 (ONNX Runtime quantises the top-level "
+            "graph only; for a loop sampler pass precision= to the loop export, which quantises "
+            "the step graph)",
+            f"{source} ({', '.join(bodies)} nodes)",
         )
     quantised = sorted(_QUANT_OPS & set(spec.ops))
     if quantised or spec.precision != "fp32":

@@ -306,6 +306,11 @@ class SamplerGraph(GraphModule):
         """The wrapped sampler's network evaluations."""
         return int(getattr(self.sampler, "network_calls", self.sampler.nfe))
 
+    def condition(self) -> Conditioning:
+        """The example condition the graph was built with (tensors and static entries): what
+        another export of the same sampler (e.g. the loop form) needs to get the same inputs."""
+        return {**dict(zip(self.cond_keys, self._examples.values())), **self.static}
+
     def forward(self, *inputs: Tensor) -> Tensor:
         n = len(self.cond_keys)
         cond = {**dict(zip(self.cond_keys, inputs[:n])), **self.static}
