@@ -42,6 +42,7 @@ Example:
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Mapping
 from typing import Any
 
@@ -49,9 +50,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from policyprune.errors import InvalidType, InvalidValue
+
+from .._kwargs import _ATTR as _INIT_KWARGS_ATTR
 from .._kwargs import records_init_kwargs
 
 __all__ = [
+    "DISPATCHES",
     "CausalSelfAttention",
     "GCDenoiser",
     "MoDeBlock",
@@ -61,14 +66,94 @@ __all__ = [
     "RouterMLP",
     "SwiGLU",
     "SwiGLUExpert",
+    "check_dispatch",
 ]
 
 _INIT_STYLES = ("default", "olmoe", "switch_t")
+#: How a block runs its routed experts (see :class:`MoDeBlock`).
+DISPATCHES = ("dense", "sparse")
 
 
 def _tracing() -> bool:
     """True under torch.compile / torch.export, where value checks and attribute writes are off."""
     return torch.compiler.is_compiling()
+
+
+def check_dispatch(value: Any) -> str:
+    """``value`` when it is one of :data:`DISPATCHES`; else InvalidType / InvalidValue.
+
+    >>> check_dispatch("sparse")
+    'sparse'
+    >>> check_dispatch("fast")
+    Traceback (most recent call last):
+    ...
+    policyprune.errors.InvalidValue: dispatch: expected one of ['dense', 'sparse'], got 'fast'
+    """
+    if not isinstance(value, str):
+        raise InvalidType(
+            "dispatch", f"one of {list(DISPATCHES)}", f"{type(value).__name__} {value!r}"
+        )
+    if value not in DISPATCHES:
+        raise InvalidValue("dispatch", f"one of {list(DISPATCHES)}", repr(value))
+    return value
+
+
+class _GatherScratch:
+    """One reusable buffer for the expert weights sparse dispatch gathers (eager, no autograd).
+
+    Shared by the blocks of one model (they run one after another). Without it every call
+    allocates the gathered copy afresh, and a fresh allocation of that size (tens of MB) is
+    page-faulted in by the OS on each call: measured slower than running every expert. A
+    concurrent call that finds the buffer in use allocates its own (``lock``). A deep copy or
+    an unpickled copy gets a new, empty buffer (shared again by the copied blocks).
+    """
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.buffer: Tensor | None = None
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> _GatherScratch:
+        return _GatherScratch()
+
+    def __reduce__(self) -> tuple[type, tuple[()]]:
+        return (_GatherScratch, ())
+
+    def take(self, shape: tuple[int, ...], like: Tensor) -> Tensor:
+        """A ``shape`` tensor with ``like``'s dtype/device over the buffer (grown if needed)."""
+        numel = 1
+        for n in shape:
+            numel *= n
+        buf = self.buffer
+        if (
+            buf is None
+            or buf.numel() < numel
+            or buf.dtype != like.dtype
+            or buf.device != like.device
+            or buf.is_inference() != torch.is_inference_mode_enabled()
+        ):
+            self.buffer = None  # free the old one first
+            self.buffer = buf = torch.empty(numel, dtype=like.dtype, device=like.device)
+        return buf[:numel].view(shape)
+
+
+def _cache_matches(cache: Any, params: tuple[Tensor, ...], versions: tuple[int, ...]) -> bool:
+    """Whether a stacked-experts cache was built from exactly these parameter values."""
+    if cache is None or cache[1] != versions:
+        return False
+    # The cached aliases keep the old storages alive, so no new parameter can reuse a pointer.
+    return all(
+        a.data_ptr() == p.data_ptr() and a.shape == p.shape and a.dtype == p.dtype
+        and a.device == p.device
+        for a, p in zip(cache[0], params)
+    )  # fmt: skip
+
+
+def _gather_rows(table: Tensor, index: Tensor, scratch: _GatherScratch | None) -> Tensor:
+    """``table.index_select(0, index)``, written into ``scratch`` when one is given."""
+    if scratch is None:
+        return table.index_select(0, index)
+    out = scratch.take((index.shape[0], *table.shape[1:]), table)
+    return torch.index_select(table, 0, index, out=out)
 
 
 class RMSNorm(nn.Module):
@@ -277,8 +362,29 @@ class MoDeBlock(nn.Module):
     tokens ``h`` and picks per token. With ``use_shared_expert`` the router scores
     ``num_experts - 1`` routed experts and picks ``top_k - 1`` of them; ``shared_mlp`` always
     runs with weight 1 (upstream's layout: ``experts.expert_0 .. expert_{E-2}``, ``shared_mlp``).
-    All routed experts are evaluated densely and weighted (unselected weights are exactly 0):
-    this keeps the graph free of data-dependent control flow, so it traces/exports.
+
+    Dispatch (``dispatch``, a plain attribute that may be changed at any time; the parameters
+    and the ``state_dict`` are the same in both modes, so a checkpoint loads into either):
+
+    - ``"dense"`` (default, upstream's numbers): every routed expert runs on every token and is
+      weighted (unselected weights are exactly 0).
+    - ``"sparse"``: only the top-k experts run. Each routing group (a sample when the decision
+      is per sample, i.e. eval with ``cond_router``; else a token) gathers its k experts'
+      weights from the experts stacked along a new first axis, and runs them as batched
+      matmuls. Index arithmetic only: no branch on tensor values, no data-dependent shapes,
+      so it traces and exports. Equal to dense up to float rounding. Costs: the gathered
+      weights are a copy of ``groups x k`` expert weight sets per call (with per-token routing
+      that grows with the tokens: prefer dense there and for large batches); in eager mode
+      without autograd the stacked copy of the experts is kept between calls (as much memory
+      again as the routed experts; rebuilt when a parameter changes) and the gathered copy is
+      written into one buffer shared by the model's blocks (a fresh allocation of that size
+      each call was measured slower than dense); :meth:`clear_dispatch_cache` frees both.
+      With autograd, or under ``torch.export``, the stack is built from the parameters in
+      every call, so gradients reach the selected experts (only those: the others get zero
+      gradients) and exporters see (and can fold) the stacking. Measured speed at the CALVIN
+      config: ``benchmarks/latency/results/mode_sparse.md``.
+
+    Both modes keep the graph free of data-dependent control flow, so both trace/export.
 
     In eval the last decisions are kept (plain attributes, not buffers; not set while
     tracing): ``last_topk_indices`` (B, k), ``last_router_probs`` (B, E),
@@ -294,6 +400,11 @@ class MoDeBlock(nn.Module):
     >>> shared = MoDeBlock(32, 4, 0.0, 0.0, use_shared_expert=True)
     >>> sorted(shared.experts), shared.router.num_experts, shared.router.top_k
     (['expert_0', 'expert_1', 'expert_2'], 3, 1)
+    >>> x, c = torch.randn(2, 6, 32), torch.randn(2, 1, 32)
+    >>> dense = blk(x, c)
+    >>> blk.dispatch = "sparse"
+    >>> torch.allclose(blk(x, c), dense, atol=1e-5)
+    True
     """
 
     def __init__(
@@ -308,6 +419,7 @@ class MoDeBlock(nn.Module):
         use_argmax: bool = False,
         cond_router: bool = True,
         use_shared_expert: bool = False,
+        dispatch: str = "dense",
     ) -> None:
         super().__init__()
         if use_shared_expert and not (top_k >= 2 and num_experts >= 2):
@@ -337,6 +449,143 @@ class MoDeBlock(nn.Module):
         self.last_topk_indices: Tensor | None = None
         self.last_router_probs: Tensor | None = None
         self.last_expert_weights: Tensor | None = None
+        # Eager, no-autograd sparse dispatch: (parameter aliases, versions, stacked experts).
+        self._expert_cache: tuple[tuple[Tensor, ...], tuple[int, ...], tuple[Tensor, ...]] | None
+        self._expert_cache = None
+        # Gather buffer; MoDeDiT gives all its blocks one shared scratch.
+        self._scratch = _GatherScratch()
+        self.dispatch = dispatch
+
+    # ---- dispatch -----------------------------------------------------------------------
+    @property
+    def dispatch(self) -> str:
+        """``"dense"`` or ``"sparse"`` (see the class doc); set it to switch."""
+        return self._dispatch
+
+    @dispatch.setter
+    def dispatch(self, value: str) -> None:
+        self._dispatch = check_dispatch(value)
+        self._expert_cache = None
+
+    def clear_dispatch_cache(self) -> None:
+        """Drop what eager sparse dispatch keeps between calls: the stacked copy of the experts
+        and the (shared) buffer of gathered weights."""
+        self._expert_cache = None
+        self._scratch.buffer = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        # deepcopy / pickling: the cache is a copy of parameters, rebuilt on demand.
+        state = dict(super().__getstate__())
+        state["_expert_cache"] = None
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        # Blocks pickled before dispatch existed ran dense.
+        state = {"_dispatch": "dense", "_scratch": _GatherScratch(), **state}
+        state["_expert_cache"] = None
+        super().__setstate__(state)
+
+    def _routed_experts(self) -> list[SwiGLUExpert]:
+        return [self.experts[f"expert_{e}"] for e in range(self.router.num_experts)]
+
+    def _expert_params(self) -> tuple[Tensor, ...]:
+        params: list[Tensor] = []
+        for e, expert in enumerate(self._routed_experts()):
+            up, down = expert.up_proj, expert.down_proj
+            if up.bias is None or down.bias is not None:
+                raise ValueError(
+                    f"experts.expert_{e}: expected an up projection with bias and a down "
+                    "projection without (the SwiGLU expert layout) for dispatch='sparse'"
+                )
+            params += [up.weight, up.bias, down.weight]
+        shapes = {
+            tuple(tuple(p.shape) for p in params[i : i + 3]) for i in range(0, len(params), 3)
+        }
+        if len(shapes) != 1:
+            raise ValueError(
+                f"dispatch='sparse': expected experts of one shape (they are stacked), got "
+                f"{sorted(shapes)}"
+            )
+        return tuple(params)
+
+    def _stack_experts(self, params: tuple[Tensor, ...]) -> tuple[Tensor, Tensor, Tensor]:
+        # Transposed once here, so the per-call matmuls need no transpose; an exporter can fold
+        # stack + transpose of the initializers into one constant. (Stack first: the dynamo
+        # exporter names a folded per-weight `w.t()` "t", which collides with an input "t".)
+        up_w = torch.stack(list(params[0::3])).transpose(1, 2).contiguous()  # (E, D, 2H)
+        up_b = torch.stack(list(params[1::3]))  # (E, 2H)
+        down_w = torch.stack(list(params[2::3])).transpose(1, 2).contiguous()  # (E, H, D)
+        return up_w, up_b, down_w
+
+    def stacked_experts(self) -> tuple[Tensor, Tensor, Tensor]:
+        """The routed experts stacked: up weights (E, D, 2H), up biases (E, 2H), down weights
+        (E, H, D) (value columns of the up projection first, then gate; ``H = 4D``).
+
+        Built from the parameters in every call when autograd needs them or while tracing;
+        otherwise a copy kept until a parameter changes (storage or in-place version).
+
+        >>> blk = MoDeBlock(8, 2, 0.0, 0.0, num_experts=3)
+        >>> [tuple(t.shape) for t in blk.stacked_experts()]
+        [(3, 8, 64), (3, 64), (3, 32, 8)]
+        """
+        params = self._expert_params()
+        if _tracing() or (torch.is_grad_enabled() and any(p.requires_grad for p in params)):
+            return self._stack_experts(params)
+        versions = tuple(p._version for p in params)  # bumped by every in-place update
+        cache = self._expert_cache  # one read: another thread may replace it meanwhile
+        if not _cache_matches(cache, params, versions):
+            self._expert_cache = cache = None  # free the old copy before building the new one
+            with torch.no_grad():
+                stacked = self._stack_experts(params)
+            cache = (tuple(p.detach() for p in params), versions, stacked)
+            self._expert_cache = cache
+        return cache[2]
+
+    def _moe_dense(self, x: Tensor, weights: Tensor) -> Tensor:
+        mixed = torch.zeros_like(x)  # (B, T, D)
+        # Index order as upstream; an unselected expert adds exactly 0 * out.
+        for e in range(self.router.num_experts):
+            expert = self.experts[f"expert_{e}"]
+            mixed = mixed + weights[..., e : e + 1] * expert(x)  # (B, T, D)
+        return mixed
+
+    def _moe_sparse(self, x: Tensor, idx: Tensor, weights: Tensor) -> Tensor:
+        up_w, up_b, down_w = self.stacked_experts()  # (E, D, 2H), (E, 2H), (E, H, D)
+        eager = not _tracing() and not torch.is_grad_enabled()
+        scratch = self._scratch if eager else None
+        if scratch is not None and scratch.lock.acquire(blocking=False):
+            try:
+                return self._run_sparse(x, idx, weights, (up_w, up_b, down_w), scratch)
+            finally:
+                scratch.lock.release()
+        return self._run_sparse(x, idx, weights, (up_w, up_b, down_w), None)
+
+    def _run_sparse(
+        self,
+        x: Tensor,
+        idx: Tensor,
+        weights: Tensor,
+        stacked: tuple[Tensor, Tensor, Tensor],
+        scratch: _GatherScratch | None,
+    ) -> Tensor:
+        up_w, up_b, down_w = stacked  # (E, D, 2H), (E, 2H), (E, H, D)
+        b, _, d = x.shape
+        r, k = idx.shape[1], idx.shape[2]  # r = 1 (one decision per sample) or T (per token)
+        g = b * r  # routing groups
+        w = weights.gather(-1, idx).reshape(g, k, 1, 1)  # (G, k, 1, 1): the chosen weights
+        flat = idx.reshape(-1)  # (G * k,): expert of each (group, slot)
+        xs = x.reshape(g, 1, -1, d)  # (G, 1, T/r, D): a group's tokens share its experts
+        wu = _gather_rows(up_w, flat, scratch).reshape(g, k, d, -1)  # (G, k, D, 2H)
+        bu = up_b.index_select(0, flat).reshape(g, k, 1, -1)  # (G, k, 1, 2H)
+        value, gate = (torch.matmul(xs, wu) + bu).chunk(2, dim=-1)  # 2 x (G, k, T/r, H)
+        h = value * F.silu(gate)  # (G, k, T/r, H)
+        dropout = self.experts["expert_0"].mlp[1]
+        if isinstance(dropout, nn.Dropout):
+            h = F.dropout(h, dropout.p, self.training)
+        # The up copy is no longer read: the scratch buffer now takes the down weights.
+        wd = _gather_rows(down_w, flat, scratch).reshape(g, k, h.shape[-1], d)  # (G, k, H, D)
+        y = (torch.matmul(h, wd) * w).sum(dim=1)  # (G, T/r, D): weighted sum over the k slots
+        return y.reshape(x.shape)  # (B, T, D)
 
     def router_probs(self, c: Tensor) -> Tensor:
         """Router probabilities (B, E) for block conditions ``c`` (B, D) or (B, 1, D).
@@ -368,11 +617,10 @@ class MoDeBlock(nn.Module):
             self.last_topk_indices = (idx if per_token else idx[:, 0]).detach()
             self.last_router_probs = (probs if per_token else probs[:, 0]).detach()
             self.last_expert_weights = (weights if per_token else weights[:, 0]).detach()
-        mixed = torch.zeros_like(x)  # (B, T, D)
-        # Index order as upstream; an unselected expert adds exactly 0 * out.
-        for e in range(self.router.num_experts):
-            expert = self.experts[f"expert_{e}"]
-            mixed = mixed + weights[..., e : e + 1] * expert(x)  # (B, T, D)
+        if self._dispatch == "sparse":
+            mixed = self._moe_sparse(x, idx, weights)  # (B, T, D)
+        else:
+            mixed = self._moe_dense(x, weights)  # (B, T, D)
         if self.use_shared_expert:
             mixed = mixed + self.shared_mlp(x)  # always on, weight 1 (after the routed ones)
         return x + mixed
@@ -392,7 +640,9 @@ class MoDeDiT(nn.Module):
     ``init_style`` is accepted (``default``/``olmoe``/``switch_t``) and, as upstream, does not
     change the initialisation (upstream never applies its ``_init_weights``). ``device`` is
     recorded only; parameters are created on the current default device. ``state_dim`` only
-    matters with ``use_proprio``.
+    matters with ``use_proprio``. ``dispatch`` (ours, not upstream's): ``"dense"`` (default) or
+    ``"sparse"`` top-k expert dispatch in every block (:class:`MoDeBlock`; same parameters and
+    ``state_dict``; switch later with :meth:`set_dispatch`).
 
     Call: ``model(states, actions, goals, sigma, uncond=False)`` with
     ``states = {"state_images": (B, N_obs, obs_dim)}``, ``actions`` (B, action_seq_len,
@@ -440,8 +690,10 @@ class MoDeDiT(nn.Module):
         use_noise_token_as_input: bool = True,
         use_custom_attn_mask: bool = False,
         init_style: str = "default",
+        dispatch: str = "dense",
     ) -> None:
         super().__init__()
+        check_dispatch(dispatch)
         unsupported = {
             "use_proprio": (use_proprio, True),
             "use_custom_attn_mask": (use_custom_attn_mask, True),
@@ -511,11 +763,60 @@ class MoDeDiT(nn.Module):
                 use_argmax=use_argmax,
                 cond_router=cond_router,
                 use_shared_expert=use_shared_expert,
+                dispatch=dispatch,
             )
             for _ in range(n_layers)
         )
+        scratch = _GatherScratch()  # the blocks run in turn: one gather buffer for all
+        for block in self.blocks:
+            block._scratch = scratch
+        self._dispatch = dispatch
         self.ln = RMSNorm(embed_dim, eps=1e-6)
         self.out = nn.Linear(embed_dim, action_dim)
+
+    @property
+    def dispatch(self) -> str:
+        """The blocks' expert dispatch, ``"dense"`` or ``"sparse"``; assigning it is
+        :meth:`set_dispatch`."""
+        return self._dispatch
+
+    @dispatch.setter
+    def dispatch(self, value: str) -> None:
+        self.set_dispatch(value)
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        super().__setstate__({"_dispatch": "dense", **state})  # pickled before dispatch: dense
+
+    def set_dispatch(self, dispatch: str) -> MoDeDiT:
+        """Switch every block to ``"dense"`` or ``"sparse"`` expert dispatch (see
+        :class:`MoDeBlock`); returns the model. Parameters and ``state_dict`` are unchanged;
+        the recorded constructor arguments (what a self-describing save stores) follow.
+
+        >>> m = MoDeDiT(obs_dim=4, goal_dim=4, device="cpu", goal_conditioned=True, action_dim=2,
+        ...     embed_dim=16, embed_pdrob=0.0, attn_pdrop=0.0, n_layers=2, n_heads=2,
+        ...     goal_seq_len=1, obs_seq_len=1, action_seq_len=3, state_dim=2)
+        >>> [b.dispatch for b in m.set_dispatch("sparse").blocks]
+        ['sparse', 'sparse']
+        """
+        check_dispatch(dispatch)
+        for block in self.blocks:
+            block.dispatch = dispatch
+        self._dispatch = dispatch
+        saved = vars(self).get(_INIT_KWARGS_ATTR)
+        if isinstance(saved, tuple) and isinstance(saved[1], dict) and "dispatch" in saved[1]:
+            saved[1]["dispatch"] = dispatch
+        return self
+
+    def clear_dispatch_cache(self) -> None:
+        """Free what eager sparse dispatch keeps between calls (see :class:`MoDeBlock`).
+
+        >>> m = MoDeDiT(obs_dim=4, goal_dim=4, device="cpu", goal_conditioned=True, action_dim=2,
+        ...     embed_dim=16, embed_pdrob=0.0, attn_pdrop=0.0, n_layers=1, n_heads=2,
+        ...     goal_seq_len=1, obs_seq_len=1, action_seq_len=3, state_dim=2, dispatch="sparse")
+        >>> m.clear_dispatch_cache()
+        """
+        for block in self.blocks:
+            block.clear_dispatch_cache()
 
     # ---- inputs -------------------------------------------------------------------------
     def validate_inputs(self, states: Any, actions: Tensor, goals: Tensor, sigma: Tensor) -> None:

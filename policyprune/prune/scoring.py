@@ -14,6 +14,24 @@
 Higher is always more important. Scores come back as plain data (block path -> float); nothing is
 written onto the model and every module's train/eval mode is restored.
 
+How the ``svd`` singular values are found (``svd_solver``; all in float64 on the CPU):
+
+``exact``      (default) ``torch.linalg.svdvals`` of each matrix, the wide ones transposed first
+               (the same singular values; LAPACK is several times faster on the tall layout).
+``gram``       the eigenvalues of the smaller Gram matrix W^T W (s_i^2 = lambda_i), one batched
+               matmul + ``eigvalsh`` per block and shape. The same numbers up to rounding (the
+               squared values carry an absolute error of about eps * s_max^2 * n, 1e-13
+               relative on the residual), about 1.5-2x faster than ``exact``.
+``lowrank``    randomized ``torch.svd_lowrank`` in float32 (q = k + 10 columns, ``lowrank_niter``
+               power iterations, seeded by ``seed``; the global RNG is left as it was): the top q
+               singular values, so it needs a fixed ``rank`` or a ``max_rank`` cap, and the
+               residual is sqrt(||W||_F^2 - sum_{i<=k} s_i^2) with the exact Frobenius norm. An
+               approximation (the top values come out slightly low, so residuals slightly high),
+               worth it only for small k; with q >= min(m, n) the exact path runs instead.
+
+A matrix whose adapter weight is 0 (a MoE expert the router never picks) adds nothing, so no
+SVD is run for it (its weights are still checked to be finite).
+
 Example:
     >>> from policyprune.adapters.dpt import TransformerForDiffusion
     >>> m = TransformerForDiffusion(input_dim=2, output_dim=2, horizon=8, n_obs_steps=2,
@@ -33,9 +51,14 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..adapter import Adapter, Block, DenoiserInputs, get_adapter, get_submodule
+from ..errors import InvalidValue, check_choice, check_int, check_type
 
 ScoreMethod = Literal["svd", "bi", "magnitude", "random", "first"]
 METHODS: tuple[str, ...] = ("svd", "bi", "magnitude", "random", "first")
+SvdSolver = Literal["exact", "gram", "lowrank"]
+SVD_SOLVERS: tuple[str, ...] = ("exact", "gram", "lowrank")
+LOWRANK_OVERSAMPLE = 10  # extra random columns of svd_lowrank beyond the k values needed
+_GRAM_BATCH_ELEMENTS = 2**25  # float64 elements stacked per batched Gram call (256 MB)
 
 
 def svd_rank(s: Tensor, rank: int | None, energy: float, max_rank: int | None) -> int:
@@ -63,9 +86,102 @@ def svd_residual(
     >>> round(svd_residual(torch.diag(torch.tensor([3.0, 2.0, 1.0])), rank=1), 6)
     2.236068
     """
-    s = torch.linalg.svdvals(w.detach().to("cpu", torch.float64))  # (min(m, n),)
+    a = w.detach().to("cpu", torch.float64)
+    if a.shape[0] < a.shape[1]:
+        a = a.T  # same singular values; LAPACK's svd is several times faster when tall
+    s = torch.linalg.svdvals(a)  # (min(m, n),)
     k = svd_rank(s, rank, energy, max_rank)
     return float(torch.sqrt((s[k:] ** 2).sum()))
+
+
+def _residual_from_squares(s2: Tensor, rank: int | None, energy: float, max_rank: int | None):
+    # s2: squared singular values (n,), descending, >= 0.
+    k = svd_rank(s2.sqrt(), rank, energy, max_rank)
+    return float(torch.sqrt(s2[k:].sum()))
+
+
+def gram_residuals(
+    mats: Sequence[Tensor],
+    rank: int | None = None,
+    energy: float = 0.9,
+    max_rank: int | None = None,
+) -> list[float]:
+    """:func:`svd_residual` of each matrix from the eigenvalues of its Gram matrix (float64).
+
+    Same-shape matrices (wide ones transposed) go through one batched matmul and one batched
+    ``eigvalsh``; equal to :func:`svd_residual` up to rounding.
+
+    >>> w = torch.diag(torch.tensor([3.0, 2.0, 1.0]))
+    >>> [round(r, 6) for r in gram_residuals([w, w[:2]], rank=1)]
+    [2.236068, 2.0]
+    """
+    out: list[float | None] = [None] * len(mats)
+    by_shape: dict[tuple[int, int], list[int]] = {}
+    tall = []
+    for i, w in enumerate(mats):
+        a = w.detach().to("cpu", torch.float64)
+        a = a.T if a.shape[0] < a.shape[1] else a  # (m, n), m >= n: the Gram matrix is n x n
+        tall.append(a)
+        by_shape.setdefault(tuple(a.shape), []).append(i)
+    for (m, n), idx in by_shape.items():
+        per_call = max(1, _GRAM_BATCH_ELEMENTS // max(m * n, 1))
+        for start in range(0, len(idx), per_call):
+            chunk = idx[start : start + per_call]
+            a = torch.stack([tall[i] for i in chunk])  # (G, m, n)
+            lam = torch.linalg.eigvalsh(a.mT @ a)  # (G, n), ascending
+            s2 = lam.flip(-1).clamp(min=0.0)  # (G, n): s_i^2, descending; rounding can dip < 0
+            for j, i in enumerate(chunk):
+                out[i] = _residual_from_squares(s2[j], rank, energy, max_rank)
+    return [float(r) for r in out]  # type: ignore[arg-type]
+
+
+def lowrank_residual(
+    w: Tensor,
+    rank: int | None = None,
+    energy: float = 0.9,
+    max_rank: int | None = None,
+    *,
+    niter: int = 4,
+    seed: int = 0,
+) -> float:
+    """:func:`svd_residual` from the top singular values of a randomized SVD (approximate).
+
+    Needs ``rank`` or ``max_rank`` (the randomized SVD finds only the top ``k + 10`` values).
+    Seeded (``seed``) without touching the global RNG; runs the exact path when ``k + 10``
+    reaches ``min(m, n)``.
+
+    >>> w = torch.randn(200, 100, generator=torch.Generator().manual_seed(0))
+    >>> abs(lowrank_residual(w, rank=5) / svd_residual(w, rank=5) - 1) < 0.01
+    True
+    """
+    if rank is None and max_rank is None:
+        raise InvalidValue(
+            "max_rank",
+            "an int >= 1 (or a fixed rank=) with svd_solver='lowrank': the randomized SVD "
+            "finds only the top singular values",
+            None,
+        )
+    a = w.detach().to("cpu", torch.float64)
+    a = a.T if a.shape[0] < a.shape[1] else a
+    k_cap = min(rank if rank is not None else max_rank, min(a.shape))  # type: ignore[type-var]
+    q = k_cap + LOWRANK_OVERSAMPLE
+    if q >= min(a.shape):
+        return svd_residual(a, rank, energy, max_rank)
+    total = float((a * a).sum())  # ||W||_F^2, exact
+    if total == 0.0 or k_cap == 0:
+        return total**0.5
+    with torch.random.fork_rng(devices=[]):  # the caller's RNG stream stays as it was
+        torch.manual_seed(seed)
+        # float32: its rounding (1e-7) is far below the method's own error (about 1e-3 at
+        # flat spectra), and the skinny matmuls run twice as fast as in float64.
+        _, s, _ = torch.svd_lowrank(a.float(), q=q, niter=niter)  # s (q,), descending
+    s2 = s.double() ** 2
+    if rank is not None:
+        k = k_cap
+    else:
+        reached = torch.searchsorted(s2.cumsum(0) / total, torch.tensor(energy, dtype=s2.dtype))
+        k = min(int(reached) + 1, k_cap)  # not reached within q values: the cap applies
+    return max(total - float(s2[:k].sum()), 0.0) ** 0.5
 
 
 def _check_finite(name: str, w: Tensor) -> None:
@@ -110,6 +226,40 @@ def _matrix_score(policy: nn.Module, adapter: Adapter, block: Block, fn, **kw) -
     for name, w in mats.items():
         _check_finite(f"{block.path}.{name}", w)
         total += weights.get(name, 1.0) * fn(w, **kw)
+    return total
+
+
+def _svd_score(
+    policy: nn.Module,
+    adapter: Adapter,
+    block: Block,
+    solver: str,
+    rank: int | None,
+    energy: float,
+    max_rank: int | None,
+    niter: int,
+    seed: int,
+) -> float:
+    mats = adapter.score_matrices(policy, block)
+    if not mats:
+        raise ValueError(f"block {block.path!r}: the adapter lists no matrices to score")
+    weights = adapter.matrix_weights(policy, block, list(mats)) or {}
+    for name, w in mats.items():
+        _check_finite(f"{block.path}.{name}", w)
+    # A zero weight adds exactly 0 to the sum: no SVD for it (unpicked MoE experts).
+    todo = [(name, w) for name, w in mats.items() if weights.get(name, 1.0) != 0.0]
+    if solver == "gram":
+        residuals = gram_residuals([w for _, w in todo], rank, energy, max_rank)
+    elif solver == "lowrank":
+        residuals = [
+            lowrank_residual(w, rank, energy, max_rank, niter=niter, seed=seed + i)
+            for i, (_, w) in enumerate(todo)
+        ]
+    else:
+        residuals = [svd_residual(w, rank, energy, max_rank) for _, w in todo]
+    total = 0.0
+    for (name, _), r in zip(todo, residuals):  # the listed order, as the other methods
+        total += weights.get(name, 1.0) * r
     return total
 
 
@@ -167,6 +317,8 @@ def score_blocks(
     calibration: Iterable[DenoiserInputs] | None = None,
     seed: int = 0,
     groups: Sequence[str] | None = None,
+    svd_solver: SvdSolver = "exact",
+    lowrank_niter: int = 4,
 ) -> dict[str, float]:
     """Importance of every block (block path -> score, higher = more important).
 
@@ -176,8 +328,12 @@ def score_blocks(
         method: one of ``svd`` (default), ``bi``, ``magnitude``, ``random``, ``first``.
         rank / energy / max_rank: the SVD truncation rule (fixed k, or energy fraction + cap).
         calibration: DenoiserInputs batches, for ``bi``.
-        seed: for ``random``.
+        seed: for ``random`` (and the randomized SVD of ``svd_solver="lowrank"``).
         groups: restrict to these block groups.
+        svd_solver: how ``svd`` finds singular values: ``exact`` (default), ``gram`` (same
+            numbers up to rounding, faster) or ``lowrank`` (randomized, needs ``rank`` or
+            ``max_rank``); see the module doc.
+        lowrank_niter: power iterations of ``lowrank`` (more: closer to exact, slower).
 
     >>> from policyprune.adapters.dpt import TransformerForDiffusion
     >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=4,
@@ -192,12 +348,22 @@ def score_blocks(
         raise ValueError(f"energy: expected a fraction in (0, 1], got {energy}")
     if rank is not None and rank < 0:
         raise ValueError(f"rank: expected an integer >= 0, got {rank}")
+    check_type("svd_solver", svd_solver, str, f"one of {list(SVD_SOLVERS)}")
+    check_choice("svd_solver", svd_solver, SVD_SOLVERS)
+    check_int("lowrank_niter", lowrank_niter, low=0)
+    if method == "svd" and svd_solver == "lowrank" and rank is None and max_rank is None:
+        raise InvalidValue(
+            "svd_solver",
+            "'exact' or 'gram' when neither rank nor max_rank is set ('lowrank' finds only "
+            "the top singular values, so it needs a fixed rank= or a max_rank= cap)",
+            repr(svd_solver),
+        )
     adapter = adapter if isinstance(adapter, Adapter) else get_adapter(adapter or policy)
     blocks = _blocks(policy, adapter, groups)
     if method == "svd":
         return {
-            b.path: _matrix_score(
-                policy, adapter, b, svd_residual, rank=rank, energy=energy, max_rank=max_rank
+            b.path: _svd_score(
+                policy, adapter, b, svd_solver, rank, energy, max_rank, lowrank_niter, seed
             )
             for b in blocks
         }
