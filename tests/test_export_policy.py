@@ -481,3 +481,27 @@ def test_gated_policy_is_refused(tmp_path):
     )
     with pytest.raises(InvalidValue, match="prune gates"):
         export_policy(graph, tmp_path / "p.onnx")
+
+
+def test_parity_of_actions_in_pixels_is_read_in_normalised_units(tmp_path):
+    """Push-T actions are pixels (0-512): float32 rounding alone is ~5e-5 there, so the policy's
+    parity multiplies its error by the un-normaliser's scale (the sampler's units), and says so;
+    a graph whose error is real still fails."""
+    torch.manual_seed(0)
+    m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=5, n_layer=1,
+                                n_head=2, n_emb=16, causal_attn=True).eval()  # fmt: skip
+    sampler = ConsistencySampler(m, DPTAdapter(), DiscreteSchedule.make(100), nfe=2)
+    scale = torch.tensor([1 / 256, 1 / 128])  # normalised = pixels * scale + offset
+    graph = PolicyGraph(sampler, {"obs": torch.zeros(1, 2, 5)}, encoders="obs",
+                        unnormalizer=(scale, torch.tensor([-1.0, -1.0])))  # fmt: skip
+    np.testing.assert_allclose(graph.parity_scale(), scale.numpy())
+    result = export_policy(graph, tmp_path / "px.onnx", parity_draws=4)
+    assert result.parity.units == "normalised action" and result.parity.passed
+    from policyprune.deploy.parity import check_parity
+
+    off = check_parity(graph, lambda f: graph(*f.values()).detach().numpy() + 0.1, draws=2)
+    # 0.1 pixel off is 0.1 / 256 = 3.9e-4 (dimension 0) and 7.8e-4 (dimension 1) normalised
+    assert not off.passed and off.max_abs_err == pytest.approx(0.1 / 128, rel=1e-3)
+    raw = PolicyGraph(sampler, {"obs": torch.zeros(1, 2, 5)}, encoders="obs")
+    assert raw.parity_scale() is None and check_parity(raw, lambda f: raw(*f.values()).detach()
+                                                       .numpy(), draws=1).units == "output"  # fmt: skip

@@ -5,16 +5,25 @@
   macOS.
 * Table 2: DP-T 8 layers x 100 NFE (DDPM) and D6 / D4 / D2 (N:8 depth pruning) x 4 NFE
   (multistep consistency sampler): params, GFLOPs, denoiser total, whole sampler.
+* Both tables on ONNX Runtime fp32 and int8 (dynamic) as columns; the teacher's 100-step
+  sampler is timed as an ONNX ``Loop`` graph (``analyze``'s loop form), the 4-step ones unrolled.
 * Checks: whole-sampler ONNX latency vs K x one denoiser call (target <= 1.05x), ONNX Runtime
   sampler vs the torch eager loop at batch 1, and the 8L x 100 vs D2 x 4 speedup (paper: 93x
   on an iPhone 13 for the denoiser).
+* Sections, each its own script run here in turn (``--sections``), summarised in latency.md
+  with their full JSON in latency.json: loop export times and ratios (``loop_export.py``), the
+  roofline fraction (``roofline.py``), quantised samplers vs the teacher (``quantized.py``),
+  ExecuTorch (``executorch_probe.py``; reported unavailable without the extra) and the
+  whole-policy graphs' parity (``policy_graph.py``).
 
-Weights are random (latency does not depend on them). Writes ``results/latency.md`` and
-``results/latency.json`` with the exact command, machine and date.
+Weights are random (latency does not depend on them), except the Push-T rows of the
+whole-policy section. Writes ``results/latency.md`` and ``results/latency.json`` with the exact
+command, machine and date.
 
 Usage:
-    python benchmarks/latency/run.py                 # full run (several minutes on 2 cores)
-    python benchmarks/latency/run.py --quick         # smoke run: D2 only, few repeats
+    python benchmarks/latency/run.py                 # full run (~25 minutes on 2 cores)
+    python benchmarks/latency/run.py --quick         # smoke run: D2 only, few repeats, no sections
+    python benchmarks/latency/run.py --sections loop roofline   # tables + those sections
 """
 
 from __future__ import annotations
@@ -25,6 +34,7 @@ import datetime as dt
 import json
 import os
 import shlex
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -37,8 +47,19 @@ from policyprune.bench.analysis import Analysis
 from policyprune.bench.report import fmt_ms
 
 HERE = Path(__file__).resolve().parent
-BACKENDS = ["torch", "onnxruntime", "coreml"]
+INT8 = "onnxruntime:int8-dynamic"
+BACKENDS = ["torch", "onnxruntime", INT8, "coreml"]
 MEASURED = ["torch", "onnxruntime"]
+#: section name -> (script, its result JSON, extra arguments)
+SECTIONS: dict[str, tuple[str, str, list[str]]] = {
+    "loop": ("loop_export.py", "loop_export.json", []),
+    "roofline": ("roofline.py", "roofline.json", []),
+    "quantized": ("quantized.py", "quantized.json", []),
+    "executorch": ("executorch_probe.py", "executorch_probe.json", []),
+    "policy": ("policy_graph.py", "policy_graph.json", []),
+    "mode": ("mode_sparse.py", "mode_sparse.json", []),
+    "encoder": ("encoder.py", "encoder.json", []),
+}
 #: LightDP Table 1 / Table 2 on an iPhone 13 (Core ML, ANE): for side-by-side reading.
 PAPER = {
     "table1": {
@@ -141,6 +162,12 @@ def checks(res: dict[str, Any]) -> dict[str, Any]:
         }
     big, small = res["variants"].get("8L"), res["variants"].get("D2")
     if big and small:
+        out["int8_D2x4_vs_fp32_8L100"] = {
+            stat: _ratio(
+                _ms(big, "sampler", "onnxruntime", stat), _ms(small, "sampler", INT8, stat)
+            )
+            for stat in ("median", "min")
+        }
         for b in MEASURED:
             out["speedup_8L100_vs_D2x4"][b] = {
                 "denoiser_total": _ratio(big.denoiser_total_ms(b), small.denoiser_total_ms(b)),
@@ -217,11 +244,14 @@ def markdown(
         (
             f"Whole sampler measured as one call: torch eager loop "
             f"{fmt_ms(t1.sampler.ms('torch'))} ms (vs {fmt_ms(den.total_ms('torch'))} ms = per "
-            "call x 100). ONNX Runtime: the 100-step graph is not exported (the unrolled export "
-            f"grows with steps x layers: {_export_note(res)}), so its total is per call x NFE. "
-            "Sampler total "
-            f"(IE + DT): torch {fmt_ms(t1.total_latency_ms('torch'))} ms, ORT "
-            f"{fmt_ms(t1.total_latency_ms('onnxruntime'))} ms."
+            "call x 100). ONNX Runtime: the 100-step sampler exported as an ONNX Loop over one "
+            f"step graph ({_export_note(res)}), {fmt_ms(t1.sampler.ms('onnxruntime'))} ms as one "
+            f"call (vs {fmt_ms(den.total_ms('onnxruntime'))} ms = per call x 100); int8-dynamic "
+            f"(the step graph quantised inside the loop) {fmt_ms(t1.sampler.ms(INT8))} ms. "
+            "Policy total "
+            f"(IE + sampler): torch {fmt_ms(t1.total_latency_ms('torch'))} ms, ORT "
+            f"{fmt_ms(t1.total_latency_ms('onnxruntime'))} ms, ORT int8 "
+            f"{fmt_ms(t1.total_latency_ms(INT8))} ms."
         ),
         "",
         "## Table 2 latency columns: depth x NFE",
@@ -230,15 +260,16 @@ def markdown(
             "GFLOPs are 2 x MACs per sample (FlopCounterMode, SDPA math backend), per denoiser "
             "call and per action chunk (x NFE). Latency columns are the denoiser side only "
             "(as the paper's Table 2): per call x NFE, and the whole sampler timed as one call "
-            "(one ONNX graph for 4 NFE; the eager loop in torch)."
+            "(one ONNX graph: unrolled for 4 NFE, a Loop for 100; the eager loop in torch). "
+            "int8: ONNX Runtime dynamic int8 of the same graphs."
         ),
         "",
         (
             "| model | depth | params (M) | NFE | GFLOPs / call | GFLOPs / chunk | "
             "DT total torch (ms) | DT total ORT (ms) | sampler torch (ms) | sampler ORT (ms) | "
-            "paper: params / GFLOPs / ms |"
+            "sampler ORT int8 (ms) | paper: params / GFLOPs / ms |"
         ),
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     for name, a in res["variants"].items():
         d = next(c for c in a.components if c.role == "denoiser")
@@ -249,7 +280,7 @@ def markdown(
             f"{d.calls} | {d.gflops_per_call:.4f} | {d.gflops_per_call * d.calls:.3f} | "
             f"{fmt_ms(d.total_ms('torch'))} | {fmt_ms(d.total_ms('onnxruntime'))} | "
             f"{fmt_ms(a.sampler.ms('torch'))} | {fmt_ms(a.sampler.ms('onnxruntime'))} | "
-            f"{pp_} / {pg} / {pl} (NFE {pn}) |"
+            f"{fmt_ms(a.sampler.ms(INT8))} | {pp_} / {pg} / {pl} (NFE {pn}) |"
         )
     lines += ["", "## Checks", ""]
     lines.append(
@@ -275,21 +306,23 @@ def markdown(
             f"{_x(r['denoiser_total'], 1)}; whole sampler {_x(r['sampler'], 1)} (8L: {basis}, "
             f"D2: the 4-step graph) (paper, iPhone 13 denoiser: {PAPER['speedup']}x)."
         )
+    q = chk.get("int8_D2x4_vs_fp32_8L100")
+    if q:
+        lines.append(
+            f"- int8-dynamic D2 x 4 vs the fp32 8L x 100 teacher on ONNX Runtime (whole samplers, "
+            f"the teacher's Loop graph): {_x(q['median'], 1)} [{_x(q['min'], 1)}] "
+            "(target 150x, stretch 200x; the quantised section below times the same pair "
+            "round-robin)."
+        )
+    lines += section_markdown(res.get("sections", {}), Path(res.get("out", HERE / "results")))
     lines += ["", "## Why this machine differs from the paper", "", why(res, chk), ""]
     return "\n".join(lines)
 
 
 def _export_note(res: dict[str, Any]) -> str:
-    # Export seconds of the 4-step D2 graph, scaled to the 100-step 8-layer teacher.
-    small = res["variants"].get("D2")
-    secs = None if small is None else small.sampler.prepare_s.get("onnxruntime")
-    if not secs:
-        return "not measured"
-    per = secs / (4 * 2)  # 4 steps x 2 layers
-    return (
-        f"the 4-step D2 graph took {secs:.0f} s, {per:.1f} s per step-layer, i.e. about "
-        f"{per * 100 * 8 / 60:.0f} min for 100 steps x 8 layers"
-    )
+    # Seconds the loop export of the 100-step teacher took here (export + ORT session).
+    secs = res["table1"].sampler.prepare_s.get("onnxruntime")
+    return "export not measured" if not secs else f"exported and loaded in {secs:.0f} s"
 
 
 def why(res: dict[str, Any], chk: dict[str, Any]) -> str:
@@ -346,10 +379,10 @@ def why(res: dict[str, Any], chk: dict[str, Any]) -> str:
             "depth (embeddings, time token, condition encoder, head, dispatch)."
         )
     bullets += [
-        "- **Export cost.** The sampler graph is unrolled over its K steps, and tracing plus "
-        f"optimizing grows with steps x layers ({_export_note(res)}), so the 100-step DDPM "
-        "teacher is timed per call x NFE on ONNX Runtime, as the paper's Table 1 also computes "
-        "its totals.",
+        "- **Export cost.** An unrolled sampler graph is traced over its K steps, so tracing "
+        "plus optimizing grows with steps x layers (about 30 min for 100 steps x 8 layers); "
+        "the loop form traces one step, so the 100-step DDPM teacher is timed as one graph "
+        f"here ({_export_note(res)}; the loop-export section compares both forms).",
         (
             "- **GFLOPs.** Ours are 2 x MACs of every matmul and convolution, attention included "
             "(SDPA math backend), per sample and call; the paper's GFLOPs column does not scale "
@@ -366,6 +399,210 @@ def why(res: dict[str, Any], chk: dict[str, Any]) -> str:
     return "\n".join(bullets)
 
 
+# ---- sections: the other latency scripts, run in turn and summarised here -------------------
+def run_sections(names: list[str], out: Path) -> dict[str, dict[str, Any]]:
+    """Run each section's script (a subprocess: its own threads and memory) writing into
+    ``out``; returns ``{name: {"status", "seconds", "result" (its JSON), "reason"}}``."""
+    done: dict[str, dict[str, Any]] = {}
+    root = HERE.parents[1]
+    for name in names:
+        script, result, extra = SECTIONS[name]
+        if name == "executorch":
+            from policyprune.deploy.executorch import executorch_unavailable_reason
+
+            reason = executorch_unavailable_reason()
+            if reason:
+                done[name] = {"status": "unavailable", "reason": reason, "result": None}
+                print(f"section {name}: unavailable ({reason})", file=sys.stderr)
+                continue
+        target = out / result if name == "executorch" else out
+        cmd = [sys.executable, str(HERE / script), "--out", str(target), *extra]
+        print(f"section {name}: {' '.join(cmd[1:])}", file=sys.stderr, flush=True)
+        start = time.perf_counter()
+        proc = subprocess.run(cmd, cwd=root, capture_output=True, text=True)
+        seconds = time.perf_counter() - start
+        entry: dict[str, Any] = {"status": "ran", "seconds": round(seconds, 1), "result": None}
+        if proc.returncode != 0:
+            entry.update(status="failed", reason=proc.stderr.strip()[-2000:])
+        path = out / result
+        if path.is_file():
+            entry["result"] = json.loads(path.read_text())
+        done[name] = entry
+    return done
+
+
+def _ratio_text(m: float | None, b: float | None) -> str:
+    return "n/a" if m is None else f"{m:.2f}x ({'n/a' if b is None else f'{b:.2f}x'})"
+
+
+def section_markdown(sections: dict[str, dict[str, Any]], out: Path) -> list[str]:
+    """latency.md's summary of each section (written into ``out``), with a link to its file."""
+    lines: list[str] = []
+    for name, entry in sections.items():
+        res = entry.get("result")
+        title = {
+            "loop": "Loop export: the K steps as an ONNX Loop over one step graph",
+            "roofline": "Roofline: the D2 x 4 sampler vs matmuls of its own shapes",
+            "quantized": "Quantised samplers (ONNX Runtime) vs the fp32 teacher",
+            "executorch": "ExecuTorch (XNNPACK) vs ONNX Runtime",
+            "policy": "Whole-policy graphs: observation in, action chunk out",
+            "mode": "MoDE at paper scale: sparse vs dense experts, SVD scoring time",
+            "encoder": "The observation encoder compressed too: width pruning, distillation, int8",
+        }[name]
+        lines += ["", f"## {title}", ""]
+        if entry["status"] == "unavailable":
+            lines.append(f"Not measured: {entry['reason']}.")
+            continue
+        if entry["status"] == "failed":
+            lines.append(
+                f"**The section's script failed** (exit code != 0): `{entry['reason'][-300:]}`"
+            )
+            if res is None:
+                continue
+        src = SECTIONS[name][1]
+        lines.append(
+            f"`{res['command']}` ({entry['seconds'] / 60:.1f} min; full table: "
+            f"[{src.replace('.json', '.md') if name != 'executorch' else src}]"
+            f"({src.replace('.json', '.md') if name != 'executorch' else src}))"
+        )
+        lines.append("")
+        if name in SUMMARIES:
+            lines += SUMMARIES[name](res)
+        else:  # the section's own report, less its title
+            own = (out / src.replace(".json", ".md")).read_text().splitlines()
+            lines += [
+                ln.replace("## ", "### ", 1) if ln.startswith("## ") else ln for ln in own[1:]
+            ]
+    return lines
+
+
+def _loop_summary(res: dict[str, Any]) -> list[str]:
+    lines = [
+        "| variant | NFE | loop export (s) | unrolled export (s) | loop / (K x call): median (best) "
+        "| unrolled / (K x call): median (best) |",
+        "|---|---:|---:|---:|---|---|",
+    ]
+    for r in res["rows"]:
+        loop, unrolled = r["loop"], r.get("unrolled") or {}
+        unrolled_s = f"{unrolled['export_s']:.1f}" if unrolled else "not run"
+        lines.append(
+            f"| {r['variant']} | {r['nfe']} | {loop['export_s']:.1f} | {unrolled_s} | "
+            f"{_ratio_text(loop.get('vs_k_calls_median'), loop.get('vs_k_calls_min'))} | "
+            f"{_ratio_text(unrolled.get('vs_k_calls_median'), unrolled.get('vs_k_calls_min'))} |"
+        )
+    return lines + [
+        "",
+        "Targets: the 100-step teacher exports in <= 60 s; whole graph <= 1.05x K calls.",
+    ]
+
+
+def _roofline_summary(res: dict[str, Any]) -> list[str]:
+    rows = res["rows"]
+    best = max(
+        (k for k in rows if k != "roofline"), key=lambda k: rows[k]["fraction_of_roofline_median"]
+    )
+    lines = [
+        f"{res['sampler']}: {res['sampler_gflops']:.3f} GFLOP per chunk; the roofline is "
+        f"{res['matmuls']} ONNX Runtime MatMuls of exactly its shapes, timed in the same run "
+        f"({rows['roofline']['gflops_per_s_median']:.1f} GFLOP/s median).",
+        "",
+        "| graph | median ms | GFLOP/s | fraction of the roofline (median / best) |",
+        "|---|---:|---:|---|",
+    ]
+    for k, r in rows.items():
+        lines.append(
+            f"| {k} | {r['median_ms']:.2f} | {r['gflops_per_s_median']:.1f} | "
+            f"{r['fraction_of_roofline_median'] * 100:.0f} % / {r['fraction_of_roofline_best'] * 100:.0f} % |"
+        )
+    verdict = "met" if rows[best]["fraction_of_roofline_median"] >= 0.67 else "missed"
+    return lines + ["", f"Target D2 x 4 >= 67 % of the roofline: {verdict} ({best})."]
+
+
+def _quantized_summary(res: dict[str, Any]) -> list[str]:
+    t = res["teacher"]
+    lines = [
+        f"fp32 teacher: one denoiser call {t['call_median_ms']:.3f} ms x 100 = "
+        f"{t['x100_median_ms']:.1f} ms (median).",
+        "",
+        "| sampler | MB | median ms | vs teacher (median / best) | rel err vs fp32 |",
+        "|---|---:|---:|---|---:|",
+    ]
+    for k, r in res["rows"].items():
+        rel = r.get("rel_err")
+        lines.append(
+            f"| {k} | {r['bytes'] / 1e6:.1f} | {r['median_ms']:.3f} | "
+            f"{r['speedup_vs_teacher_median']:.0f}x / {r['speedup_vs_teacher_best']:.0f}x | "
+            f"{'—' if rel is None else f'{rel:.3f}'} |"
+        )
+    best = max(
+        (r["speedup_vs_teacher_median"] for k, r in res["rows"].items() if k.startswith("D2-int8")),
+        default=None,
+    )
+    if best is not None:
+        verdict = "met" if best >= 150 else "missed"
+        stretch = "met" if best >= 200 else "missed"
+        lines += [
+            "",
+            f"Target int8 D2 x 4 >= 150x (stretch 200x): {best:.0f}x, {verdict} (stretch {stretch}).",
+        ]
+    return lines
+
+
+def _executorch_summary(res: dict[str, Any]) -> list[str]:
+    lines = [
+        f"ExecuTorch {res['versions']['executorch']} (torchao {res['versions']['torchao']}), "
+        f"{res['model']}; {res['timing']}.",
+        "",
+        "| runtime | export (s) | MB | parity max abs err | median ms | time / ONNX Runtime's "
+        "(median / best) |",
+        "|---|---:|---:|---:|---:|---|",
+    ]
+    for k, r in res["latency"].items():
+        e = res["exports"].get(k)
+        exported = (
+            f"{e['export_s']:.1f} | {e['bytes'] / 1e6:.1f} | {e['parity_max_abs_err']:.2e}"
+            if e
+            else "— | — | — (eager)"
+        )
+        lines.append(
+            f"| {k} | {exported} | {r['median_ms']:.2f} | "
+            f"{r['vs_onnxruntime_median']:.2f}x / {r['vs_onnxruntime_min']:.2f}x |"
+        )
+    return lines
+
+
+def _policy_summary(res: dict[str, Any]) -> list[str]:
+    lines = [
+        f"Parity: ONNX Runtime vs the torch policy, {res['parity']['draws']} draws, target "
+        f"<= {res['parity']['tol']:g}.",
+        "",
+        "| policy | graph | export (s) | parity max abs err | median ms |",
+        "|---|---|---:|---:|---:|",
+    ]
+    for r in res["rows"]:
+        ok = "" if r["parity_passed"] else " **FAIL**"
+        lines.append(
+            f"| {r['policy']} | {r['graph']} | {r['export_s']:.1f} | "
+            f"{r['parity_max_abs_err']:.2e}{ok} | {r.get('median_ms', float('nan')):.2f} |"
+        )
+    for sp in res.get("speedups", []):
+        lines.append("")
+        lines.append(
+            f"Whole policy {sp['family']}: teacher / compressed {sp['median']:.1f}x (median), "
+            f"{sp['best']:.1f}x (fastest calls)."
+        )
+    return lines
+
+
+SUMMARIES = {
+    "loop": _loop_summary,
+    "roofline": _roofline_summary,
+    "quantized": _quantized_summary,
+    "executorch": _executorch_summary,
+    "policy": _policy_summary,
+}
+
+
 def to_json(
     res: dict[str, Any], chk: dict[str, Any], command: str, machine: dict[str, Any]
 ) -> dict[str, Any]:
@@ -379,6 +616,7 @@ def to_json(
         "table2": {k: v.to_json() for k, v in res["variants"].items()},
         "checks": chk,
         "paper": PAPER,
+        "sections": res.get("sections", {}),
     }
 
 
@@ -389,8 +627,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--budget", type=float, default=10.0, help="max seconds of timing per graph")
-    p.add_argument("--quick", action="store_true", help="8L and D2 only (smoke run)")
+    p.add_argument("--quick", action="store_true", help="8L and D2 only, no sections (smoke run)")
+    p.add_argument(
+        "--sections",
+        nargs="*",
+        choices=list(SECTIONS),
+        default=None,
+        help=f"sections to run after the tables (default: all of {' '.join(SECTIONS)}; "
+        "none with --quick)",
+    )
     args = p.parse_args(argv)
+    if args.sections is None:
+        args.sections = [] if args.quick else list(SECTIONS)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     command = " ".join(
@@ -403,6 +651,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     res = run(args)
     chk = checks(res)
+    res["sections"], res["out"] = run_sections(args.sections, out), str(out)
     machine = {
         **machine_info(args.threads),
         "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),

@@ -34,7 +34,7 @@ class ParityError(AssertionError):
     >>> Parity(1, (1,), 0.5, 0.5, 1e-4, (0.5,)).check()  # doctest: +ELLIPSIS
     Traceback (most recent call last):
     ...
-    policyprune.deploy.parity.ParityError: export: max abs error 0.5 over 1 draws ...
+    policyprune.deploy.parity.ParityError: export: max abs error 0.5 (output units) over 1 draws ...
     """
 
 
@@ -52,6 +52,9 @@ class Parity:
     mean_abs_err: float
     tol: float | None
     per_draw: tuple[float, ...]
+    #: what the errors are measured in: the graph's output, or (a graph with
+    #: ``parity_scale()``, e.g. a policy whose un-normaliser is affine) the normalised action
+    units: str = "output"
 
     @property
     def passed(self) -> bool | None:
@@ -68,13 +71,15 @@ class Parity:
             "tol": self.tol,
             "passed": self.passed,
             "per_draw": list(self.per_draw),
+            "units": self.units,
         }
 
     def check(self, what: str = "export") -> Parity:
         """Raise :class:`ParityError` when it did not pass; returns ``self``."""
         if self.passed is False:
             raise ParityError(
-                f"{what}: max abs error {self.max_abs_err:.3g} over {self.draws} draws "
+                f"{what}: max abs error {self.max_abs_err:.3g} ({self.units} units) over "
+                f"{self.draws} draws "
                 f"(batches {list(self.batches)}) exceeds the tolerance {self.tol:g}"
             )
         return self
@@ -100,7 +105,9 @@ def check_parity(
     """Compare ``candidate(inputs)`` with ``graph(*inputs)`` on ``draws`` random inputs.
 
     Draw ``i`` uses batch ``batches[i % len(batches)]``, so a dynamic batch axis is exercised
-    on the same file. Inputs are seeded (``seed``) for reproducibility.
+    on the same file. Inputs are seeded (``seed``) for reproducibility. A graph with a
+    ``parity_scale()`` (per last-axis scale, e.g. a policy's affine un-normaliser) has its
+    first output's errors multiplied by it: parity in the sampler's normalised units.
 
     Sketch, not run as a doctest (it needs an exported graph and its session)::
 
@@ -109,6 +116,7 @@ def check_parity(
     if draws < 1:
         raise ValueError(f"draws: expected an integer >= 1, got {draws}")
     gen = torch.Generator().manual_seed(seed)
+    scale = getattr(graph, "parity_scale", lambda: None)()
     errs, means, used = [], [], []
     for i in range(draws):
         batch = int(batches[i % len(batches)])
@@ -122,6 +130,8 @@ def check_parity(
                 f"{[b.shape for b in ref]} (batch {batch})"
             )
         diffs = [np.abs(a - b) for a, b in zip(got, ref)]
+        if scale is not None:
+            diffs[0] = diffs[0] * np.abs(scale)  # (..., D) * (D,): normalised units
         errs.append(float(max(d.max(initial=0.0) for d in diffs)))
         means.append(float(np.mean([d.mean() for d in diffs])))
         used.append(batch)
@@ -132,6 +142,7 @@ def check_parity(
         mean_abs_err=float(np.mean(means)),
         tol=tol,
         per_draw=tuple(errs),
+        units="output" if scale is None else "normalised action",
     )
 
 

@@ -52,6 +52,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -477,6 +478,26 @@ class PolicyGraph(GraphModule):
             return None
         sampled = self.sampler_graph._examples["noise"]
         return TensorCall(self.back, {"sampled": sampled}, output_names=("action",))
+
+    def parity_scale(self) -> np.ndarray | None:
+        """Per action dimension, what turns an error in the policy's action units into one in
+        the sampler's normalised units (the un-normaliser's ``scale``), so parity reads the same
+        for actions in pixels or in [-1, 1]: float32 rounding of a 500-pixel action is ~5e-5
+        absolute. ``None`` (raw units) for an un-normaliser that is not affine.
+
+        >>> from policyprune.bench.spec import PolicySpec
+        >>> from policyprune.adapters.dpt import TransformerForDiffusion
+        >>> m = TransformerForDiffusion(2, 2, horizon=8, n_obs_steps=2, cond_dim=4, n_layer=1,
+        ...     n_head=2, n_emb=16, causal_attn=True)
+        >>> spec = PolicySpec.from_policy(m, sampler="consistency", nfe=1)
+        >>> g = PolicyGraph.from_spec(spec, unnormalizer=(torch.tensor([0.5, 4.0]), torch.zeros(2)))
+        >>> g.parity_scale().tolist()
+        [0.5, 4.0]
+        """
+        unnorm = self.back.unnormalizer
+        if isinstance(unnorm, AffineNormalizer) and unnorm.inverse:
+            return unnorm.scale.detach().cpu().numpy().astype(np.float64)
+        return None
 
     def forward(self, *inputs: Tensor) -> Tensor:
         n = len(self.obs_names)
