@@ -46,6 +46,11 @@ SECTIONS: dict[str, list[str]] = {
     "policyprune.adapter": ["Adapter", "Block", "BlockGroup", "DenoiserInputs"],
     "policyprune.prune.scheme": ["plan_scheme", "parse_runs", "keep_masks", "NMRun"],
     "policyprune.prune.width": ["prune_mlp_width"],
+    "policyprune.prune.encoder": [
+        "prune_encoder_channels",
+        "EncoderPruneReport",
+        "EncoderDistiller",
+    ],
     "policyprune.sampling.schedules": ["DiscreteSchedule", "EDMSchedule"],
     "policyprune.sampling.flow": ["FlowSchedule"],
     "policyprune.sampling.solvers": ["get_solver"],
@@ -60,7 +65,7 @@ SECTIONS: dict[str, list[str]] = {
     "policyprune.sampling.registry": ["build_sampler", "sampler_kind"],
     "policyprune.distill": ["distill"],
     "policyprune.distill.bank": ["build_bank", "BankBatches", "ConditionWindows", "concat_banks"],
-    "policyprune.deploy.loop": ["export_loop_onnx", "run_loop"],
+    "policyprune.deploy.loop": ["export_loop_onnx", "run_loop", "trajectory_feeds"],
     "policyprune.deploy.policy_graph": ["export_policy", "PolicyGraph", "executed_steps"],
     "policyprune.deploy.executorch": [
         "export_executorch",
@@ -83,6 +88,7 @@ SECTIONS: dict[str, list[str]] = {
     "policyprune.atomic": ["atomic_path", "atomic_dir", "recover", "verify_manifest"],
     "policyprune.bench": ["PolicySpec", "compare"],
     "policyprune.bench.plan": ["measure", "choose", "pareto_front", "LatencyTable", "PlanRow"],
+    "policyprune.bench.latency": ["parse_backends", "get_backend", "backend_key"],
 }
 
 

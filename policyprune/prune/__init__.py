@@ -4,7 +4,8 @@ physical cut, pruned models on disk, and the reference prune + fine-tune driver.
 Modules: :mod:`.scheme` (N:M runs), :mod:`.scoring` (SVD residual and baselines),
 :mod:`.gates` (learnable keep-masks), :mod:`.result` (what is kept), :mod:`.surgery`
 (``finalize`` / ``apply_prune``), :mod:`.storage` (``save_pruned`` / ``load_pruned``),
-:mod:`.width` (optional MLP width), :mod:`.finetune` (``prune_and_finetune``).
+:mod:`.width` (optional MLP width), :mod:`.encoder` (observation-encoder channel width and
+feature distillation), :mod:`.finetune` (``prune_and_finetune``).
 
 Example:
     >>> from policyprune.prune import PruneResult
@@ -15,6 +16,7 @@ Example:
 
 from __future__ import annotations
 
+from .encoder import EncoderDistiller, EncoderPruneReport, prune_encoder_channels
 from .gates import GateSet, PruneConfig, insert_gates, remove_gates
 from .result import PruneResult, gate_result, selection_result
 from .scheme import plan_scheme
@@ -23,6 +25,8 @@ from .storage import PruneMeta, load_pruned, read_prune_meta, save_pruned
 from .surgery import apply_prune, count_parameters, finalize
 
 __all__ = [
+    "EncoderDistiller",
+    "EncoderPruneReport",
     "GateSet",
     "PruneConfig",
     "PruneMeta",
@@ -34,6 +38,7 @@ __all__ = [
     "insert_gates",
     "load_pruned",
     "plan_scheme",
+    "prune_encoder_channels",
     "read_prune_meta",
     "remove_gates",
     "save_pruned",
