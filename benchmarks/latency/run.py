@@ -146,9 +146,7 @@ def checks(res: dict[str, Any]) -> dict[str, Any]:
         "speedup_8L100_vs_D2x4": {},
     }
     for name, a in res["variants"].items():
-        if a.sampler.nfe > 8:
-            continue
-        k = a.sampler.nfe
+        k = a.sampler.nfe  # 8L x 100: the loop graph; the others unrolled
         out["sampler_vs_k_calls"][name] = {
             b: {
                 stat: _ratio(_ms(a, "sampler", b, stat), _scale(_ms(a, "denoiser", b, stat), k))
@@ -292,10 +290,12 @@ def markdown(
         ort, vs = r["onnxruntime"], chk["ort_vs_torch_sampler"][name]
         got = [x for x in (ort["median"], ort["min"]) if x is not None]
         verdict = "n/a" if not got else ("meets" if min(got) <= 1.05 else "misses")
+        k = res["variants"][name].sampler.nfe
+        form = res["variants"][name].sampler.graph_form.get("onnxruntime", "unrolled")
         lines.append(
-            f"- {name} x 4: whole-sampler ONNX graph / (4 x one ONNX denoiser call) = "
+            f"- {name} x {k}: whole-sampler ONNX graph ({form}) / ({k} x one ONNX denoiser call) = "
             f"{_x(ort['median'], 3)} [{_x(ort['min'], 3)}] ({verdict} the <= 1.05x target); torch "
-            f"loop / (4 x one call) = {_x(r['torch']['median'])} [{_x(r['torch']['min'])}]; "
+            f"loop / ({k} x one call) = {_x(r['torch']['median'])} [{_x(r['torch']['min'])}]; "
             f"ORT sampler vs torch eager loop: {_x(vs['median'])} [{_x(vs['min'])}] faster."
         )
     big = res["variants"].get("8L")
