@@ -1,1 +1,1 @@
-"""Bundled family adapters and reference architectures (DP-T, MDT-V, MoDE)."""
+"""Bundled family adapters and reference architectures (DP-T, MDT-V, MoDE, LeRobot stand-ins)."""
