@@ -401,6 +401,13 @@ class Adapter:
         """Shape of one sample's action chunk, e.g. ``(horizon, action_dim)``."""
         return tuple(self.example_inputs(policy, batch=1).sample.shape[1:])
 
+    def policy_schedule(self, policy: nn.Module) -> Any | None:
+        """The noise / flow schedule ``policy`` was trained with, when the adapter can read it
+        off the model (a scheduler attribute, a config's step count and time convention), else
+        ``None`` (default): samplers built without a schedule then use it instead of the time
+        kind's generic default, which may have another grid or time convention."""
+        return None
+
     # ---- (d) physical removal ------------------------------------------------------------
     def remove_blocks(self, policy: nn.Module, group: BlockGroup, keep: list[int]) -> None:
         """Keep only the units ``keep`` (indices into ``group.blocks``); every module path of a

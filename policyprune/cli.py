@@ -598,8 +598,9 @@ def add_export(sub: Any) -> None:
     p.add_argument("--out", required=True, metavar="PATH", help=".onnx file or .mlpackage")
     p.add_argument(
         "--precision",
-        choices=("fp16", "fp32"),
-        help="Core ML precision (default fp16); ONNX is fp32",
+        choices=("fp16", "fp32", "int8", "palettize-6", "palettize-4"),
+        help="Core ML precision (default fp16; int8 / palettize-N: fp16 compute with compressed "
+        "weights); ONNX is fp32",
     )
     p.add_argument("--draws", type=_positive_int, default=4, help="parity draws (default 4)")
     p.add_argument(

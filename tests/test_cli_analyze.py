@@ -56,6 +56,8 @@ def test_json_validates_against_the_schema(tmp_path, capsys):
         "2",
         "--max-graph-nfe",
         "0",
+        "--loop",
+        "off",  # per call x NFE (the loop form is tests/test_analyze_precision.py's)
         "--json",
         str(path),
         *FAST,
@@ -71,7 +73,7 @@ def test_json_validates_against_the_schema(tmp_path, capsys):
     assert den["gflops_per_call"] > 0
     assert den["latency_ms"]["torch"] > 0 and den["latency_ms"]["onnxruntime"] > 0
     assert doc["sampler"]["kind"] == "ConsistencySampler" and doc["sampler"]["nfe"] == 2
-    assert doc["sampler"]["latency_ms"]["onnxruntime"] is None  # max-graph-nfe 0
+    assert doc["sampler"]["latency_ms"]["onnxruntime"] is None  # max-graph-nfe 0, no loop
     assert "max_graph_nfe" in doc["sampler"]["unavailable"]["onnxruntime"]
     assert doc["total_latency_ms"]["torch"] > 0 and doc["total_latency_ms"]["onnxruntime"] > 0
     assert doc["settings"]["threads"] == 1 and doc["machine"]["cpu_count"] >= 1

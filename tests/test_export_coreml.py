@@ -74,4 +74,28 @@ def test_integer_inputs_become_int32_and_path_is_checked(tmp_path):
     with pytest.raises(ValueError, match="is not a directory"):
         export_coreml(graph, tmp_path / "file" / "emb.mlpackage")
     with pytest.raises(ValueError, match="precision"):
-        export_coreml(graph, tmp_path / "emb2.mlpackage", precision="int8")
+        export_coreml(graph, tmp_path / "emb2.mlpackage", precision="int4")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("precision", "op"),
+    [("int8", "constexpr_affine_dequantize"), ("palettize-4", "constexpr_lut_to_dense")],
+)
+def test_compressed_weights_are_in_the_spec(tmp_path, precision, op):
+    """Core ML weight compression (int8 linear, 4-bit palette) is checked on Linux by the spec:
+    the weights sit in dequantise-at-load ops and the package shrinks."""
+    base = export(sampler(2), tmp_path / "fp16.mlpackage", "coreml", precision="fp16").spec
+    result = export(sampler(2), tmp_path / f"{precision}.mlpackage", "coreml", precision=precision)
+    spec = result.spec
+    assert spec.precision == precision and spec.ops.get(op, 0) > 0
+    # one compressed tensor per weight matrix (the unrolled steps share them)
+    assert spec.compressed_weights == spec.ops[op] > 0
+    assert spec.size_bytes < base.size_bytes * (0.75 if precision == "int8" else 0.5)
+    assert [t.name for t in spec.inputs] == [t.name for t in base.inputs]
+    if platform.system() != "Darwin":
+        assert result.parity is None
+    else:  # reported, not asserted
+        assert result.parity is not None and result.parity.tol is None
+    with pytest.raises(ValueError, match="precision"):
+        export(sampler(2), tmp_path / "x.mlpackage", "coreml", precision="int4")

@@ -319,11 +319,22 @@ def test_cli_plans_from_a_measurement(saved, tmp_path, capsys):
         out_json,
     )
     assert code == 0, err
-    assert "choice: 4:8 x NFE 2 (fp32, depth 4) at 1.05 ms <= 2 ms on onnxruntime" in out
-    assert "expected retention 65.2% (lightdp-4-8-traj2)" in out
+    # the choice follows the committed Table 2: the best retention among the synthetic rows
+    # within 2 ms (of each cell's rows, the best; variants and second seeds left out)
+    best: dict[tuple[str, int], tuple[float, str]] = {}
+    for r in json.loads(quality.read_text())["rows"]:
+        if r.get("retention") is None or r.get("primary_training_seed") is False:
+            continue
+        key = (r["scheme"] or "8:8", r["nfe"])
+        best[key] = max(best.get(key, (-1.0, "")), (r["retention"], r["cell"]))
+    fits = [x for x in SYNTH if x.backend == ORT and x.latency_ms <= 2 and (x.scheme, x.nfe) in best]
+    pick = max(fits, key=lambda x: (best[(x.scheme, x.nfe)][0], -x.latency_ms))
+    retention, cell = best[(pick.scheme, pick.nfe)]
+    assert f"choice: {pick.scheme} x NFE {pick.nfe} (fp32, depth {pick.depth})" in out, out
+    assert f"expected retention {retention * 100:.1f}% ({cell})" in out, out
     assert "Pareto front (latency vs quality)" in out and "lightdp-4-8-traj4" in out
     doc = json.loads(out_json.read_text())
-    assert doc["plan"]["choice"]["choice"]["scheme"] == "4:8"
+    assert doc["plan"]["choice"]["choice"]["scheme"] == pick.scheme
     assert doc["plan"]["front_keys"] == ["latency_ms", "quality"]
     assert doc["plan"]["quality_file"] == str(quality)
     # what --json wrote is a measurement again

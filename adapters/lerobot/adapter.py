@@ -184,6 +184,10 @@ class LeRobotMultiTaskDiTAdapter(Adapter):
     time_kind = "discrete"
     objective: ClassVar[str] = "diffusion"
 
+    def policy_schedule(self, policy: nn.Module) -> Any:
+        """The policy's own schedule (:func:`schedule_for`): the samplers' default."""
+        return schedule_for(policy)
+
     # ---- (a) discovery ---------------------------------------------------------------------
     def match(self, policy: nn.Module) -> str | None:
         why = _dit_problem(policy)
@@ -377,6 +381,10 @@ class LeRobotPi0Adapter(Adapter):
 
     name = "lerobot-pi0"
     time_kind = "flow"
+
+    def policy_schedule(self, policy: nn.Module) -> Any:
+        """The policy's own schedule (:func:`schedule_for`): the samplers' default."""
+        return schedule_for(policy)
 
     # ---- (a) discovery ---------------------------------------------------------------------
     def match(self, policy: nn.Module) -> str | None:

@@ -416,7 +416,9 @@ def run_sections(names: list[str], out: Path) -> dict[str, dict[str, Any]]:
                 print(f"section {name}: unavailable ({reason})", file=sys.stderr)
                 continue
         target = out / result if name == "executorch" else out
-        cmd = [sys.executable, str(HERE / script), "--out", str(target), *extra]
+        if target.resolve().is_relative_to(root):  # the recorded command reads as typed in root
+            target = target.resolve().relative_to(root)
+        cmd = [sys.executable, str(HERE.relative_to(root) / script), "--out", str(target), *extra]
         print(f"section {name}: {' '.join(cmd[1:])}", file=sys.stderr, flush=True)
         start = time.perf_counter()
         proc = subprocess.run(cmd, cwd=root, capture_output=True, text=True)

@@ -423,7 +423,7 @@ class CoreMLBackend(Backend):
     """
 
     name = "coreml"
-    precisions = ("fp16", "fp32")
+    precisions = ("fp16", "fp32", "int8", "palettize-6", "palettize-4")
 
     def __init__(
         self,

@@ -236,7 +236,8 @@ def export(
             policies whose adapter cannot build them (the generic fallback): its ``cond`` is the
             example conditioning and its ``sample`` must have the sampler's action shape.
         precision: ``"fp32"`` (ONNX; Core ML option) or ``"fp16"`` (Core ML default).
-        tol: max abs error allowed (default 1e-4 for FP32, 5e-2 for FP16).
+        tol: max abs error allowed (default 1e-4 for FP32, 5e-2 for FP16; none for Core ML's
+            compressed weights, whose parity is reported, not asserted).
         loop: ONNX only: the steps as an ONNX ``Loop`` over one traced step graph
             (:mod:`policyprune.deploy.loop`) instead of unrolled, so export time and file size
             do not grow with the steps (a 100-step DDPM teacher exports in seconds); same
@@ -265,7 +266,8 @@ def export(
         raise TypeError(f"loop: expected a bool, got {type(loop).__name__}")
     if loop and format != "onnx":
         raise ValueError(f"loop: the loop export is ONNX only, got format {format!r}")
-    tol = TOLERANCE[precision] if tol is None else tol
+    # compressed Core ML weights: parity reported (on macOS), not asserted (no default bound)
+    tol = TOLERANCE.get(precision) if tol is None else tol
     action_shape = None
     if example_inputs is not None:
         example_inputs = check_example_inputs(example_inputs)

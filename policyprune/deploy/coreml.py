@@ -31,7 +31,17 @@ from .onnx import ExportError, TensorInfo, root_cause
 from .tracing import quiet, traceable
 from .wrap import GraphModule
 
-PRECISIONS = ("fp16", "fp32")
+#: ``fp16`` / ``fp32`` compute; the others are fp16 compute with compressed weights (post-training,
+#: ``coremltools.optimize.coreml``): ``int8`` linear symmetric per output channel, ``palettize-6``
+#: / ``palettize-4`` a uniform 64 / 16-entry lookup table per tensor (coremltools' k-means mode
+#: needs scikit-learn, not a dependency here)
+PRECISIONS = ("fp16", "fp32", "int8", "palettize-6", "palettize-4")
+#: the MIL ops that hold compressed weights (dequantised at load, on device)
+COMPRESSED_OPS = (
+    "constexpr_affine_dequantize",
+    "constexpr_lut_to_dense",
+    "constexpr_blockwise_shift_scale",
+)
 _ML_DTYPES = {"FLOAT32": "float32", "FLOAT16": "float16", "INT32": "int32", "DOUBLE": "float64"}
 
 
@@ -52,6 +62,8 @@ class CoreMLSpec:
     outputs: tuple[TensorInfo, ...]
     weight_dtypes: dict[str, int] = field(default_factory=dict)
     prediction: str = ""
+    #: weight tensors stored compressed (int8 / palette ops, see :data:`COMPRESSED_OPS`)
+    compressed_weights: int = 0
     format: str = field(default="coreml")
 
     @property
@@ -70,6 +82,7 @@ class CoreMLSpec:
             "n_ops": self.n_ops,
             "ops": dict(sorted(self.ops.items(), key=lambda kv: -kv[1])),
             "weight_dtypes": self.weight_dtypes,
+            "compressed_weights": self.compressed_weights,
             "inputs": [t.to_json() for t in self.inputs],
             "outputs": [t.to_json() for t in self.outputs],
             "prediction": self.prediction,
@@ -141,7 +154,9 @@ def export_coreml(
         graph: a :mod:`policyprune.deploy.wrap` module.
         path: the ``.mlpackage`` directory to write (missing parents are created; the package
             appears complete or not at all).
-        precision: ``"fp16"`` (compute and weights in half; I/O stays float32) or ``"fp32"``.
+        precision: ``"fp16"`` (compute and weights in half; I/O stays float32), ``"fp32"``, or
+            fp16 compute with compressed weights: ``"int8"``, ``"palettize-6"``,
+            ``"palettize-4"`` (:data:`PRECISIONS`; the spec's ``compressed_weights`` counts them).
         batch: the fixed batch size of the package (Core ML shapes are static here).
         deployment_target: a ``coremltools.target`` name, e.g. ``"iOS16"``, ``"macOS13"``.
 
@@ -163,7 +178,7 @@ def export_coreml(
         for n, v in inputs.items()
     ]
     ml_outputs = [ct.TensorType(name=n, dtype=np.float32) for n in graph.output_names]
-    compute = ct.precision.FLOAT16 if precision == "fp16" else ct.precision.FLOAT32
+    compute = ct.precision.FLOAT32 if precision == "fp32" else ct.precision.FLOAT16
     with atomic_path(path, "Core ML path") as tmp:
         try:
             with traceable(graph), quiet():
@@ -178,6 +193,7 @@ def export_coreml(
                     minimum_deployment_target=target,
                     skip_model_load=coreml_unavailable_reason() is not None,
                 )
+                model = _compress_weights(model, precision)
                 model.save(str(tmp))
         except Exception as err:
             raise ExportError(
@@ -185,6 +201,23 @@ def export_coreml(
                 f"failed: {root_cause(err)}"
             ) from err
     return coreml_spec(path, precision=precision, deployment_target=deployment_target)
+
+
+def _compress_weights(model: Any, precision: str) -> Any:
+    """``model`` with its weights compressed for ``precision`` (unchanged for fp16 / fp32).
+    Every weight tensor qualifies (``weight_threshold=0``): the small ones are few bytes."""
+    if precision in ("fp16", "fp32"):
+        return model
+    import coremltools.optimize.coreml as cto
+
+    if precision == "int8":
+        op = cto.OpLinearQuantizerConfig(
+            mode="linear_symmetric", dtype="int8", granularity="per_channel", weight_threshold=0
+        )
+        return cto.linear_quantize_weights(model, cto.OptimizationConfig(global_config=op))
+    nbits = int(precision.split("-")[1])
+    op = cto.OpPalettizerConfig(mode="uniform", nbits=nbits, weight_threshold=0)
+    return cto.palettize_weights(model, cto.OptimizationConfig(global_config=op))
 
 
 def _feature_info(feature: Any, ct: Any) -> TensorInfo:
@@ -235,6 +268,7 @@ def coreml_spec(
         outputs=tuple(_feature_info(f, ct) for f in spec.description.output),
         weight_dtypes=dict(weights),
         prediction="available" if reason is None else f"unavailable: {reason}",
+        compressed_weights=sum(ops.get(name, 0) for name in COMPRESSED_OPS),
     )
 
 
@@ -253,6 +287,7 @@ def load_coreml(path: str | os.PathLike, compute_units: str = "ALL") -> Any:
 
 
 __all__ = [
+    "COMPRESSED_OPS",
     "PRECISIONS",
     "CoreMLSpec",
     "coreml_spec",

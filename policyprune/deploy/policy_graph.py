@@ -1050,7 +1050,8 @@ def export_policy(
             here, run and parity-checked only on macOS).
         loop: ONNX only: the sampler's steps as an ONNX ``Loop`` (:mod:`.loop`), the
             normaliser and encoders before it, the un-normaliser after; same inputs/output.
-        precision: ``"fp32"`` (ONNX; Core ML option) or ``"fp16"`` (Core ML default).
+        precision: ``"fp32"`` (ONNX; Core ML option), ``"fp16"`` (Core ML default), or Core ML's
+            compressed weights ``"int8"`` / ``"palettize-6"`` / ``"palettize-4"``.
         tol: max abs error allowed (default 1e-4 for FP32, 5e-2 for FP16).
         optimize, opset, deployment_target: as :func:`policyprune.export`.
 
@@ -1079,7 +1080,8 @@ def export_policy(
     out = check_output_path(path, "export path")
     graph = _as_policy_graph(policy)
     check_not_gated(graph.sampler)
-    tol = TOLERANCE.get(precision, TOLERANCE["fp32"]) if tol is None else float(tol)
+    # compressed Core ML weights (int8, palettize-N): parity reported on macOS, not asserted
+    tol = TOLERANCE.get(precision) if tol is None else float(tol)
     start = time.perf_counter()
     try:
         if format == "onnx" and loop:
@@ -1096,7 +1098,7 @@ def export_policy(
         # An exporter error, a parity failure or a runtime refusing the graph (a piece that
         # baked its example in can fix the batch axis): name the piece when one is the cause.
         try:
-            _blame(graph, min(tol, TOLERANCE["fp32"]))  # names the piece that does not trace
+            _blame(graph, min(tol or 1.0, TOLERANCE["fp32"]))  # names the piece that does not trace
         except InvalidValue as named:
             raise named from err
         raise

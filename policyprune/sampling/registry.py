@@ -86,7 +86,9 @@ def build_sampler(
 ) -> Sampler:
     """A sampler of ``kind`` (one of :data:`SAMPLERS`) with ``nfe`` steps.
 
-    Defaults come from :data:`TEACHERS` by the adapter's time kind. For ``consistency`` the
+    Defaults come from :data:`TEACHERS` by the adapter's time kind, unless the adapter reads
+    the policy's own schedule (:meth:`~policyprune.adapter.Adapter.policy_schedule`): then a
+    teacher kind runs its whole grid and every kind uses it. For ``consistency`` the
     distillation skip is the schedule's default when ``nfe`` fits its grid, else 1.
     ``options`` go to the sampler class (``eta=``, ``clipped_eps=`` for DDIM, ...).
 
@@ -108,7 +110,12 @@ def build_sampler(
     if kind not in SAMPLER_CLASSES:
         raise InvalidValue("sampler", f"one of {list(SAMPLERS)}", repr(kind))
     check_int("nfe", nfe, low=1, optional=True)
+    own = adapter.policy_schedule(policy) if schedule is None else None
+    if own is not None and kind in TEACHER_KINDS and nfe is None:
+        nfe = own.num_steps  # the teacher on the grid it was trained with
     nfe = nfe or (teacher_nfe if kind != "consistency" else 4)
+    if own is not None and (kind not in TEACHER_KINDS or nfe <= own.num_steps):
+        schedule = own  # the policy's own schedule (grid, time convention) over the default
     if schedule is None:
         # A teacher at NFE above the default grid gets a grid with that many steps.
         grow = kind in TEACHER_KINDS and nfe > teacher_nfe
