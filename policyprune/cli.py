@@ -598,6 +598,7 @@ def add_export(sub: Any) -> None:
     p.add_argument("--out", required=True, metavar="PATH", help=".onnx file or .mlpackage")
     p.add_argument(
         "--precision",
+        # policyprune.deploy.coreml.PRECISIONS, spelled out: building the parser imports no torch
         choices=("fp16", "fp32", "int8", "palettize-6", "palettize-4"),
         help="Core ML precision (default fp16; int8 / palettize-N: fp16 compute with compressed "
         "weights); ONNX is fp32",

@@ -50,7 +50,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from policyprune.errors import InvalidType, InvalidValue
+from policyprune.errors import InvalidType, check_choice
 
 from .._kwargs import _ATTR as _INIT_KWARGS_ATTR
 from .._kwargs import records_init_kwargs
@@ -89,13 +89,11 @@ def check_dispatch(value: Any) -> str:
     ...
     policyprune.errors.InvalidValue: dispatch: expected one of ['dense', 'sparse'], got 'fast'
     """
-    if not isinstance(value, str):
+    if not isinstance(value, str):  # stricter than check_choice: True is not a dispatch
         raise InvalidType(
             "dispatch", f"one of {list(DISPATCHES)}", f"{type(value).__name__} {value!r}"
         )
-    if value not in DISPATCHES:
-        raise InvalidValue("dispatch", f"one of {list(DISPATCHES)}", repr(value))
-    return value
+    return check_choice("dispatch", value, DISPATCHES)
 
 
 class _GatherScratch:

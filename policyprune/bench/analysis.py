@@ -442,20 +442,20 @@ def analyze(
             results.append(res)
         sampler = SamplerResult(kind=spec.sampler_kind, nfe=spec.network_calls)
         too_long = spec.network_calls > max_graph_nfe
-        looped = loop is True or (loop is None and too_long and _has_loop_form(spec.sampler))
-        loop_keys = frozenset(b.key for b in objs if b.name == "onnxruntime") if looped else None
+        has_loop = _has_loop_form(spec.sampler)
+        looped = loop is True or (loop is None and too_long and has_loop)
+        loop_keys = frozenset(b.key for b in objs if looped and b.name == "onnxruntime")
         skip = {}
-        for b in objs:
-            if b.name not in EXPORTING or (loop_keys and b.key in loop_keys):
-                continue
-            if too_long:
-                skip[b.key] = (
-                    f"whole-sampler graph not built for NFE {spec.network_calls} > max_graph_nfe "
-                    f"{max_graph_nfe} (the unrolled export grows linearly with NFE); the total "
-                    "uses denoiser per call x NFE"
-                )
-        if looped and not _has_loop_form(spec.sampler):
-            for key in loop_keys or ():
+        if too_long:
+            for b in objs:
+                if b.name in EXPORTING and b.key not in loop_keys:
+                    skip[b.key] = (
+                        f"whole-sampler graph not built for NFE {spec.network_calls} > "
+                        f"max_graph_nfe {max_graph_nfe} (the unrolled export grows linearly with "
+                        "NFE); the total uses denoiser per call x NFE"
+                    )
+        if not has_loop:
+            for key in loop_keys:
                 skip[key] = f"loop=True: {type(spec.sampler).__name__} has no loop form"
         runner.time(
             f"sampler ({spec.network_calls} steps)",
@@ -463,7 +463,7 @@ def analyze(
             spec.batch,
             sampler,
             skip,
-            loop_keys or frozenset(),
+            loop_keys,
         )
     return Analysis(
         model=spec.name,

@@ -43,6 +43,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..deploy.coreml import PRECISIONS as COREML_PRECISIONS
+from ..deploy.executorch import PRECISIONS as EXECUTORCH_PRECISIONS
+from ..deploy.quantize import PRECISIONS as ONNX_QUANTIZED
 from ..deploy.tracing import traceable
 from ..deploy.wrap import GraphModule
 
@@ -341,7 +344,7 @@ class OnnxRuntimeBackend(Backend):
     """
 
     name = "onnxruntime"
-    precisions = ("fp32", "fp16", "int8-dynamic", "int8-static")
+    precisions = ("fp32", *ONNX_QUANTIZED)  # quantised copies of the fp32 export
 
     @staticmethod
     def default_device() -> str:
@@ -371,7 +374,9 @@ class OnnxRuntimeBackend(Backend):
         path = Path(workdir or ".") / f"{type(graph).__name__}_{id(graph):x}.onnx"
         start = time.perf_counter()
         export_onnx(graph, path)
-        return self._session(graph, path, start)
+        if self.precision != "fp32":
+            path = self._quantized(graph, path)
+        return self._session(path, start)
 
     def prepare_loop(self, graph: GraphModule, workdir: str | os.PathLike | None = None) -> Runner:
         """Like :meth:`prepare` for a :class:`~policyprune.deploy.wrap.SamplerGraph`, exported in
@@ -384,26 +389,27 @@ class OnnxRuntimeBackend(Backend):
         # the step graph is quantised before it goes into the loop body (ORT's quantiser
         # would leave a Loop body in fp32)
         export_loop_onnx(graph.sampler, path, graph.condition(), precision=self.precision)
-        return self._session(graph, path, start, quantized=True)
+        return self._session(path, start)
 
-    def _session(
-        self, graph: GraphModule, path: Path, start: float, quantized: bool = False
-    ) -> Runner:
+    def _quantized(self, graph: GraphModule, path: Path) -> Path:
+        """A ``self.precision`` copy of the fp32 graph at ``path`` (a sibling file)."""
+        from ..deploy.quantize import quantize_onnx
+
+        out = path.with_suffix(f".{self.precision}.onnx")
+        calibration = None
+        if self.precision == "int8-static":  # random example inputs: latency, not accuracy
+            calibration = [
+                self.convert_inputs(
+                    graph.example_inputs(batch=1, generator=torch.Generator().manual_seed(i))
+                )
+                for i in range(4)
+            ]
+        quantize_onnx(path, out, self.precision, calibration=calibration, draws=2)
+        return out
+
+    def _session(self, path: Path, start: float) -> Runner:
         from ..deploy.onnx import ort_session
 
-        if self.precision != "fp32" and not quantized:
-            from ..deploy.quantize import quantize_onnx
-
-            src, path = path, path.with_suffix(f".{self.precision}.onnx")
-            calibration = None
-            if self.precision == "int8-static":  # random example inputs: latency, not accuracy
-                calibration = [
-                    self.convert_inputs(
-                        graph.example_inputs(batch=1, generator=torch.Generator().manual_seed(i))
-                    )
-                    for i in range(4)
-                ]
-            quantize_onnx(src, path, self.precision, calibration=calibration, draws=2)
         self.export_seconds[str(path)] = time.perf_counter() - start
         session = ort_session(path, threads=self.threads, device=self.device)
         return Runner(lambda feeds: session.run(None, feeds))
@@ -423,7 +429,7 @@ class CoreMLBackend(Backend):
     """
 
     name = "coreml"
-    precisions = ("fp16", "fp32", "int8", "palettize-6", "palettize-4")
+    precisions = COREML_PRECISIONS
 
     def __init__(
         self,
@@ -515,7 +521,7 @@ class ExecuTorchBackend(Backend):
     """
 
     name = "executorch"
-    precisions = ("fp32", "int8")
+    precisions = EXECUTORCH_PRECISIONS
 
     def __init__(
         self, threads: int | None = None, device: str | None = None, precision: str | None = None

@@ -45,14 +45,6 @@ from typing import Any
 from ..errors import InvalidValue, ValidationError, is_int, is_real
 
 FORMAT = "policyprune.latency-table/1"
-#: the precision each backend runs in through :func:`policyprune.bench.analyze` (Core ML's
-#: backend converts to an FP16 mlprogram; ONNX export, ExecuTorch's and torch are FP32)
-MEASURED_PRECISION = {
-    "torch": "fp32",
-    "onnxruntime": "fp32",
-    "coreml": "fp16",
-    "executorch": "fp32",
-}
 #: bits per weight, used to rank precisions (more bits: less compressed)
 PRECISION_BITS = {
     "fp32": 32,
@@ -61,6 +53,8 @@ PRECISION_BITS = {
     "int8": 8,
     "int8-dynamic": 8,
     "int8-static": 8,
+    "palettize-6": 6,
+    "palettize-4": 4,
 }
 #: pareto keys and whether larger is better
 KEY_LARGER_IS_BETTER = {
@@ -705,7 +699,8 @@ def measure(
       where the whole sampler is timed as one call (torch's eager loop; exporting backends up
       to ``max_graph_nfe``), each NFE is its own analysis.
 
-    ``precisions``: the backend's precisions to time (default its :data:`MEASURED_PRECISION`),
+    ``precisions``: the backend's precisions to time (default its own, the first of its
+    ``precisions``: fp32, Core ML fp16),
     each as the ``analyze`` column ``backend:precision`` (ONNX Runtime: ``fp16``,
     ``int8-dynamic``, ``int8-static``; ExecuTorch: ``int8``), so every row carries its precision.
     ``settings`` records the graphs and calls timed.
@@ -731,7 +726,7 @@ def measure(
         )
     backend = names[0]
     allowed = list(BACKENDS[backend].precisions)
-    precisions = [MEASURED_PRECISION[backend]] if precisions is None else list(precisions)
+    precisions = allowed[:1] if precisions is None else list(precisions)
     if not precisions or any(p not in allowed for p in precisions):
         raise InvalidValue(
             "precisions",
@@ -761,10 +756,9 @@ def measure(
     machine: dict[str, Any] = {}
     rows: list[PlanRow] = []
     graphs = timed = 0
-    encoders: list[Any] | None = None
     for precision in precisions:
         key = backend_key(backend, precision)
-        encoders = None  # the encoders run in this precision too: timed once per precision
+        encoders: list[Any] | None = None  # they run in this precision too: timed once per one
         for scheme in schemes:
             variant = _variant(spec, scheme, score)
             depth = sum(len(g) for g in variant.adapter.block_groups(variant.policy))
@@ -989,7 +983,6 @@ def write_plot(
 
 __all__ = [
     "FORMAT",
-    "MEASURED_PRECISION",
     "Choice",
     "LatencyTable",
     "MeasurementFailed",

@@ -1098,7 +1098,8 @@ def export_policy(
         # An exporter error, a parity failure or a runtime refusing the graph (a piece that
         # baked its example in can fix the batch axis): name the piece when one is the cause.
         try:
-            _blame(graph, min(tol or 1.0, TOLERANCE["fp32"]))  # names the piece that does not trace
+            # names the piece that does not trace
+            _blame(graph, TOLERANCE["fp32"] if tol is None else min(tol, TOLERANCE["fp32"]))
         except InvalidValue as named:
             raise named from err
         raise

@@ -63,6 +63,7 @@ import torch
 from torch import Tensor, nn
 
 from ..errors import InvalidType, InvalidValue, check_int, check_real, check_type
+from .scoring import preserved_modes
 
 #: What example inputs / batches may be: one tensor (``encoder(x)``), a tuple or list
 #: (``encoder(*x)``) or a dict of keyword tensors (``encoder(**x)``).
@@ -111,14 +112,9 @@ def _tensors(field_name: str, out: Any) -> list[Tensor]:
 def _evaluating(module: nn.Module) -> Iterator[None]:
     """Eval mode (so dropout does not fire and norms use running stats) and the CPU RNG
     forked, every module's ``training`` flag restored after."""
-    flags = [(m, m.training) for m in module.modules()]
-    module.eval()
-    try:
-        with torch.random.fork_rng(devices=[]):
-            yield
-    finally:
-        for m, was in flags:
-            m.training = was
+    with preserved_modes(module), torch.random.fork_rng(devices=[]):
+        module.eval()
+        yield
 
 
 def _run(module: nn.Module, inputs: Inputs) -> list[Tensor]:

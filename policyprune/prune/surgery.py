@@ -37,6 +37,7 @@ from ..adapter import Adapter, BlockGroup, DenoiserInputs, get_adapter, get_subm
 from ..errors import InvalidValue, check_type
 from .gates import GATES_ATTR, GateSet, get_gates, remove_gates
 from .result import PruneResult, gate_result
+from .scoring import preserved_modes
 
 #: The self-check's tolerance: max |cut - gated| <= ATOL + RTOL * max |gated|, per output.
 #: Both models run the same kernels on the same inputs, so they agree to rounding.
@@ -486,14 +487,9 @@ def self_check(
 
 
 def _run(model: nn.Module, adapter: Adapter, inputs: DenoiserInputs) -> Any:
-    modes = [(m, m.training) for m in model.modules()]
-    try:
+    with preserved_modes(model), torch.no_grad(), torch.random.fork_rng(devices=[]):
         model.eval()
-        with torch.no_grad(), torch.random.fork_rng(devices=[]):
-            return adapter.denoise(model, *_cloned(inputs))
-    finally:
-        for m, training in modes:
-            m.training = training
+        return adapter.denoise(model, *_cloned(inputs))
 
 
 def _cloned(inputs: DenoiserInputs) -> tuple[Tensor, Tensor, dict[str, Any]]:
